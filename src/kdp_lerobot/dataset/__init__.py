@@ -1,0 +1,1 @@
+"""Recording expert episodes into LeRobot datasets."""

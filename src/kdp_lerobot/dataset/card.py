@@ -1,0 +1,83 @@
+"""The dataset card (``README.md`` in the dataset root, Hugging Face hub style)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from kdp_lerobot import spec
+from kdp_lerobot.env.base import CRASH_PENALTY, OUT_OF_ROAD_PENALTY, PROGRESS_WEIGHT, SPEED_WEIGHT, SUCCESS_REWARD
+
+REWARD_DOC = (
+    f"Per step: {PROGRESS_WEIGHT:g} x progress along the route (m) + {SPEED_WEIGHT:g} x speed / 80 km/h. "
+    f"The step that ends the episode gets instead {SUCCESS_REWARD:+g} on reaching the goal, "
+    f"{CRASH_PENALTY:+g} on a crash, {OUT_OF_ROAD_PENALTY:+g} on leaving the road."
+)
+
+
+def card_text(repo_id: str, summary, seed: int) -> str:
+    tasks = "\n".join(f"| {i} | {sc} | {spec.TASKS[sc]} |" for i, sc in enumerate(spec.SCENARIOS))
+    return f"""---
+license: apache-2.0
+task_categories:
+- robotics
+tags:
+- LeRobot
+- autonomous-driving
+- highway-env
+- kdp
+configs:
+- config_name: default
+  data_files: data/*/*.parquet
+---
+
+# {repo_id}
+
+Expert demonstrations for the Knowledge-Driven Diffusion Policy (KDP), recorded with
+`kdp-record` from the `lerobot_policy_kdp` package: a rule-based driver (IDM speed control,
+pure-pursuit steering, gap acceptance at conflicts) in three highway-env scenarios. LeRobot
+dataset format v3.0, 10 frames per second (one frame per decision).
+
+## Episodes
+
+Episode i of every scenario was recorded with env seed {seed} + i.
+
+{summary.table()}
+
+## Scenarios (`scenario_index`, `task`)
+
+| scenario_index | scenario | task |
+|---|---|---|
+{tasks}
+
+`task_index` follows the order in which tasks first appear in the dataset; `scenario_index` is the
+fixed index above.
+
+## Features
+
+{spec.feature_table_markdown()}
+### Other columns
+
+| key | dtype | meaning |
+|---|---|---|
+| `next.reward` | float32 | reward after the action: {REWARD_DOC} |
+| `next.done` | bool | the episode ended after this action (success, crash, off road or time limit) |
+| `next.success` | bool | the ego reached its route's goal after this action |
+| `scenario_index` | int64 | index of the scenario, see above |
+
+## Loading
+
+```python
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+ds = LeRobotDataset("{repo_id}", root="<this folder>",
+                    delta_timestamps={{"action": [i / 10 for i in range(-1, 7)]}})
+
+import datasets
+raw = datasets.load_dataset("parquet", data_dir="<this folder>/data", split="train")
+```
+"""
+
+
+def write_card(root: str | Path, repo_id: str, summary, seed: int) -> Path:
+    path = Path(root) / "README.md"
+    path.write_text(card_text(repo_id, summary, seed))
+    return path

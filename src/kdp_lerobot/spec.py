@@ -1,0 +1,97 @@
+"""The one place where every observation and action dimension is defined.
+
+The env builds its observations from these tables, the recorder writes them into the dataset's
+feature metadata (``names``) and its card, and the docs render them. Change a row here and all three
+follow.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Scenario names in a fixed order. The order is the ``scenario_index`` written to datasets and the
+#: knowledge category used by the policy's mutual-information routing loss.
+SCENARIOS: tuple[str, ...] = ("InRamp", "Intersection", "Roundabout")
+
+#: One task string per scenario (LeRobot's ``task`` column).
+TASKS: dict[str, str] = {
+    "InRamp": "merge from the on-ramp into the main road",
+    "Intersection": "cross the unsignalized intersection along the route",
+    "Roundabout": "drive through the roundabout to the route's exit",
+}
+
+# Vehicle and sensor constants (the paper's MetaDrive vehicle, see docs/environment.md).
+MAX_STEERING_DEG = 40.0
+MAX_STEERING = float(np.deg2rad(MAX_STEERING_DEG))
+MAX_SPEED = 80.0 / 3.6  # m/s
+MAX_THROTTLE_ACC = 4.0  # m/s^2 at a2 = +1
+MAX_BRAKE_DEC = 8.0  # m/s^2 at a2 = -1
+LIDAR_RAYS = 240
+LIDAR_RANGE = 50.0  # m
+ACTION_HISTORY = 3  # number of past actions in the ego state
+NAV_WAYPOINT_DISTANCES = (5.0, 10.0, 20.0, 30.0, 40.0)  # m ahead along the route
+NAV_SCALE = 50.0  # m, waypoint coordinates are divided by this
+EDGE_SCALE = 10.0  # m, road-edge distances are divided by this and clipped to [0, 1]
+GOAL_SCALE = 300.0  # m
+STATE_BOUND = 3.0  # every state value is clipped to [-3, 3] (only the lateral offset can pass 1)
+
+
+@dataclass(frozen=True)
+class Dim:
+    name: str
+    unit: str
+    normalization: str
+
+
+def _state_dims() -> list[Dim]:
+    dims = [
+        Dim("speed", "m/s", f"/ {MAX_SPEED:.2f} (80 km/h), in [0, 1]"),
+        Dim("steering", "rad", f"/ {MAX_STEERING:.4f} (40 deg), in [-1, 1]; positive turns left"),
+        Dim("heading_deviation", "rad", "ego heading minus lane heading, wrapped, / pi, in [-1, 1]; positive = pointing left"),
+        Dim("lateral_offset", "m", "signed offset from the route lane's centre / lane width; positive = left"),
+        Dim("left_edge_distance", "m", f"distance to the left road edge / {EDGE_SCALE:g}, clipped to [0, 1]"),
+        Dim("right_edge_distance", "m", f"distance to the right road edge / {EDGE_SCALE:g}, clipped to [0, 1]"),
+        Dim("yaw_rate", "rad/s", "heading change per second, / 1 rad/s, clipped to [-1, 1]; positive = turning left"),
+    ]
+    for k in range(1, ACTION_HISTORY + 1):
+        dims.append(Dim(f"action_t-{k}.steer", "-", f"a1 applied {k} decision(s) ago, in [-1, 1]"))
+        dims.append(Dim(f"action_t-{k}.accel", "-", f"a2 applied {k} decision(s) ago, in [-1, 1]"))
+    for d in NAV_WAYPOINT_DISTANCES:
+        dims.append(Dim(f"waypoint_{d:g}m.forward", "m", f"route point {d:g} m ahead, ego frame x (forward) / {NAV_SCALE:g}"))
+        dims.append(Dim(f"waypoint_{d:g}m.left", "m", f"route point {d:g} m ahead, ego frame y (left) / {NAV_SCALE:g}"))
+    dims.append(Dim("goal_distance", "m", f"distance to the goal along the route / {GOAL_SCALE:g}, clipped to [0, 1]"))
+    return dims
+
+
+STATE_DIMS: tuple[Dim, ...] = tuple(_state_dims())
+STATE_NAMES: list[str] = [d.name for d in STATE_DIMS]
+STATE_DIM = len(STATE_DIMS)
+
+LIDAR_NAMES: list[str] = [f"lidar_{i * 360.0 / LIDAR_RAYS:g}deg" for i in range(LIDAR_RAYS)]
+LIDAR_DOC = (
+    f"{LIDAR_RAYS} rays over 360 deg in the ego frame: ray i points at angle i * 1.5 deg measured "
+    "counter-clockwise from the ego's heading (ray 0 straight ahead, ray 60 to the left, ray 120 "
+    f"behind, ray 180 to the right). Value = distance to the first vehicle or obstacle / {LIDAR_RANGE:g} m, "
+    "in [0, 1], 1 = nothing within range. Road edges are not seen (they are in the state)."
+)
+
+ACTION_NAMES: list[str] = ["steer", "accel"]
+ACTION_DOC = (
+    f"a1 in [-1, 1]: steering angle = {MAX_STEERING_DEG:g} deg * a1 (positive turns left). "
+    f"a2 in [-1, 1]: throttle = max(0, a2) gives up to +{MAX_THROTTLE_ACC:g} m/s^2, "
+    f"brake = max(0, -a2) gives up to -{MAX_BRAKE_DEC:g} m/s^2. Speed stays in [0, 80 km/h]: braking never reverses."
+)
+
+
+def feature_table_markdown() -> str:
+    """Markdown tables of every observation and action dimension (used by docs and the dataset card)."""
+    lines = ["| index | name | unit | normalization |", "|---|---|---|---|"]
+    for i, d in enumerate(STATE_DIMS):
+        lines.append(f"| {i} | `{d.name}` | {d.unit} | {d.normalization} |")
+    out = ["### `observation.state` (ego state + navigation, "
+           f"{STATE_DIM} values)", "", *lines, "",
+           f"### `observation.environment_state` (LiDAR, {LIDAR_RAYS} values)", "", LIDAR_DOC, "",
+           "### `action` (2 values)", "", ACTION_DOC, ""]
+    return "\n".join(out)

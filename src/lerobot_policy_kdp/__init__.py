@@ -1,0 +1,4 @@
+"""Module LeRobot's plugin discovery imports (by the distribution's name): registers the `kdp`
+policy config and the `kdp_driving` env config, so `lerobot-train`/`lerobot-eval` need no flag."""
+
+import kdp_lerobot  # noqa: F401  (registers the gymnasium envs)
