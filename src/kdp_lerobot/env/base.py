@@ -212,10 +212,12 @@ class DrivingEnv(AbstractEnv):
         return placed
 
     def _update_car_poses(self) -> None:
-        for c in self.cars:
-            r = self.routes[c.route]
-            c.pos = r.position(c.s, c.lat)
-            c.heading = r.heading(c.s)
+        if not self.cars:
+            return
+        pos, hdg = self.table.poses(np.array([c.route for c in self.cars]), np.array([c.s for c in self.cars]),
+                                    np.array([c.lat for c in self.cars]))
+        for c, p, h in zip(self.cars, pos, hdg):
+            c.pos, c.heading = p, float(h)
 
     def agent_arrays(self):
         """Positions, headings, speeds of all cars followed by the ego (the last row)."""
@@ -321,10 +323,10 @@ class DrivingEnv(AbstractEnv):
             if self.time >= c.next_mobil:
                 c.next_mobil = self.time + 1.0
                 self._mobil(c)
-            acc = float(idm_acceleration(c.v, gaps[i], v_leads[i], c.params))
+            acc = idm_acceleration(c.v, float(gaps[i]), float(v_leads[i]), c.params)
             stop = self.yield_distance(c.route, c.s, c.v, c.ticket, c.params.politeness)
-            if np.isfinite(stop):
-                acc = min(acc, float(idm_acceleration(c.v, max(stop, 0.0), 0.0, c.params)))
+            if stop < np.inf:
+                acc = min(acc, idm_acceleration(c.v, max(stop, 0.0), 0.0, c.params))
             acc = max(acc, -8.0)
             c.v = max(c.v + acc * dt, 0.0)
             c.s += c.v * dt
@@ -406,7 +408,6 @@ class DrivingEnv(AbstractEnv):
         self.history = np.roll(self.history, 1, axis=0)
         self.history[0] = a
         self._on_ego_progress()
-        self._update_car_poses()
         off = self.out_of_road()
         success = self.reached_goal() and not (self.ego.crashed or off)
         terminated = bool(success or self.ego.crashed or off)

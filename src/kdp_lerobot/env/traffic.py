@@ -11,6 +11,7 @@ approach zone first (a first-come-first-served ticket: a total order, so equals 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -65,13 +66,13 @@ class Car:
     heading: float = 0.0
 
 
-def idm_acceleration(v, gap, v_lead, p: DriverParams):
-    """IDM with ``gap = inf`` meaning free road. Works on scalars or arrays."""
-    free = 1.0 - (np.maximum(v, 0.0) / p.v0) ** 4
-    dv = v - v_lead
-    s_star = p.s0 + np.maximum(0.0, v * p.time_gap + v * dv / (2.0 * np.sqrt(p.a_max * p.b_comf)))
-    interaction = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
-    return p.a_max * (free - interaction)
+def idm_acceleration(v: float, gap: float, v_lead: float, p: DriverParams) -> float:
+    """IDM acceleration; ``gap = inf`` means free road. Scalar math: this runs per car per substep."""
+    free = 1.0 - (max(v, 0.0) / p.v0) ** 4
+    if not math.isfinite(gap):
+        return p.a_max * free
+    s_star = p.s0 + max(0.0, v * p.time_gap + v * (v - v_lead) / (2.0 * math.sqrt(p.a_max * p.b_comf)))
+    return p.a_max * (free - (s_star / max(gap, 0.1)) ** 2)
 
 
 class RouteTable:
@@ -89,6 +90,17 @@ class RouteTable:
             self.headings[i, : len(r.points)] = r.headings
             self.headings[i, len(r.points):] = r.headings[-1]
         self._k = np.arange(LOOKAHEAD_SAMPLES) * LOOKAHEAD_STEP
+        self.cos, self.sin = np.cos(self.headings), np.sin(self.headings)
+
+    def poses(self, route_ids: np.ndarray, s: np.ndarray, lat: np.ndarray):
+        """Positions (Q,2) and headings (Q,) at arc lengths ``s`` with lateral offsets ``lat``."""
+        f = s / DS
+        i = np.clip(f.astype(int), 0, self.n[route_ids] - 2)
+        frac = np.clip(f - i, 0.0, 1.0)[:, None]
+        p = self.points[route_ids, i] * (1 - frac) + self.points[route_ids, i + 1] * frac
+        c, sn = self.cos[route_ids, i], self.sin[route_ids, i]
+        p += lat[:, None] * np.stack([-sn, c], axis=1)
+        return p, self.headings[route_ids, i]
 
     def leaders(self, route_ids, s, pos_all, heading_all, speed_all, self_index):
         """Gap to and along-path speed of the nearest agent on each query's path ahead.
@@ -106,13 +118,16 @@ class RouteTable:
         idx = np.clip(idx.astype(int), 0, self.n[route_ids][:, None] - 1)
         pts = self.points[route_ids[:, None], idx]  # (Q,K,2)
         hdg = self.headings[route_ids[:, None], idx]  # (Q,K)
-        rel = pos_all[None, None, :, :] - pts[:, :, None, :]  # (Q,K,M,2)
-        c, sn = np.cos(hdg)[..., None], np.sin(hdg)[..., None]
-        lon = rel[..., 0] * c + rel[..., 1] * sn  # (Q,K,M)
-        lat = -rel[..., 0] * sn + rel[..., 1] * c
-        # an agent blocks the path if its body reaches within a half width of the centre line
-        rel_h = heading_all[None, None, :] - hdg[..., None]
-        half_extent = 0.5 * CAR_LENGTH * np.abs(np.sin(rel_h)) + 0.5 * CAR_WIDTH * np.abs(np.cos(rel_h))
+        c, sn = self.cos[route_ids[:, None], idx][..., None], self.sin[route_ids[:, None], idx][..., None]
+        dx = pos_all[None, None, :, 0] - pts[:, :, None, 0]  # (Q,K,M)
+        dy = pos_all[None, None, :, 1] - pts[:, :, None, 1]
+        lon = dx * c + dy * sn
+        lat = -dx * sn + dy * c
+        # an agent blocks the path if its body reaches within a half width of the centre line;
+        # sin/cos of the relative heading from products, not trig on the (Q,K,M) grid
+        ca, sa = np.cos(heading_all)[None, None, :], np.sin(heading_all)[None, None, :]
+        sin_rel, cos_rel = sa * c - ca * sn, ca * c + sa * sn
+        half_extent = 0.5 * CAR_LENGTH * np.abs(sin_rel) + 0.5 * CAR_WIDTH * np.abs(cos_rel)
         inside = (np.abs(lat) < 0.5 * CAR_WIDTH + half_extent + 0.3) & (np.abs(lon) <= LOOKAHEAD_STEP / 2 + 0.01)
         self_index = np.asarray(self_index)
         own = self_index >= 0

@@ -74,9 +74,9 @@ class RuleExpert:
         pos, hdg, spd = env.agent_arrays()
         n = len(env.cars)
         gap, v_lead = env.table.leaders(np.array([e.route]), np.array([e.s]), pos, hdg, spd, np.array([n]))
-        acc = float(idm_acceleration(e.speed, gap[0], v_lead[0], params))
+        acc = idm_acceleration(e.speed, float(gap[0]), float(v_lead[0]), params)
         stop = env.yield_distance(e.route, e.s, e.speed, env.ego_ticket, is_ego=True, gap_time=cfg.yield_gap_time)
         if np.isfinite(stop):
-            acc = min(acc, float(idm_acceleration(e.speed, max(stop, 0.0), 0.0, params)))
+            acc = min(acc, idm_acceleration(e.speed, max(stop, 0.0), 0.0, params))
         a2 = acc / spec.MAX_THROTTLE_ACC if acc >= 0 else acc / spec.MAX_BRAKE_DEC
         return np.array([self.steering(env), np.clip(a2, -1.0, 1.0)], dtype=np.float32)

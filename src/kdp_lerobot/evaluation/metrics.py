@@ -1,0 +1,90 @@
+"""The paper's six closed-loop metrics, from per-episode results.
+
+- success rate: episodes that reached the route's goal;
+- collision rate: episodes that ended in a crash with a vehicle;
+- average episodic reward: the env's return (see docs/environment.md);
+- average velocity: the ego's mean speed over an episode's steps (m/s), averaged over episodes;
+- acceleration variance: the variance of the ego's longitudinal acceleration (m/s^2) over an
+  episode's steps, averaged over episodes;
+- average completion steps: decisions to reach the goal, over successful episodes only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+#: Seeds for evaluation start here; recording uses 0, 1, 2, ... and tests use small seeds.
+EVAL_SEED_BASE = 100_000
+
+
+@dataclass
+class EpisodeResult:
+    scenario: str
+    seed: int
+    success: bool
+    crashed: bool
+    out_of_road: bool
+    time_limit: bool
+    reward: float
+    steps: int
+    mean_speed: float
+    acc_variance: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def run_episode(env, act: Callable, seed: int) -> EpisodeResult:
+    """Roll out ``act(env, obs) -> action`` for one episode."""
+    obs, info = env.reset(seed=seed)
+    speeds, accs, total, steps = [], [], 0.0, 0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(act(env, obs))
+        total += reward
+        steps += 1
+        speeds.append(info["speed"])
+        accs.append(info["acceleration"])
+        if terminated or truncated:
+            break
+    return EpisodeResult(
+        scenario=env.unwrapped.scenario, seed=seed, success=bool(info["is_success"]), crashed=bool(info["crashed"]),
+        out_of_road=bool(info["out_of_road"]) and not info["crashed"], time_limit=bool(truncated and not terminated),
+        reward=float(total), steps=steps, mean_speed=float(np.mean(speeds)), acc_variance=float(np.var(accs)),
+    )
+
+
+def summarize(results: list[EpisodeResult]) -> dict[str, dict[str, float]]:
+    """Per scenario (in first-seen order): the six metrics plus off-road and time-limit rates."""
+    out: dict[str, dict[str, float]] = {}
+    for sc in dict.fromkeys(r.scenario for r in results):
+        rs = [r for r in results if r.scenario == sc]
+        ok = [r for r in rs if r.success]
+        out[sc] = {
+            "episodes": len(rs),
+            "success_rate": float(np.mean([r.success for r in rs])),
+            "collision_rate": float(np.mean([r.crashed for r in rs])),
+            "out_of_road_rate": float(np.mean([r.out_of_road for r in rs])),
+            "time_limit_rate": float(np.mean([r.time_limit for r in rs])),
+            "avg_episodic_reward": float(np.mean([r.reward for r in rs])),
+            "avg_velocity": float(np.mean([r.mean_speed for r in rs])),
+            "acceleration_variance": float(np.mean([r.acc_variance for r in rs])),
+            "avg_completion_steps": float(np.mean([r.steps for r in ok])) if ok else float("nan"),
+        }
+    return out
+
+
+def markdown_table(summary: dict[str, dict[str, float]], label: str | None = None) -> str:
+    head = "| " + ("model | " if label else "") + "scenario | episodes | success | collision | off road | time limit | " \
+           "avg episodic reward | avg velocity (m/s) | acc. variance | avg completion steps (successes) |"
+    rows = [head, "|" + "---|" * (head.count("|") - 1)]
+    for sc, m in summary.items():
+        rows.append(
+            "| " + (f"{label} | " if label else "") + f"{sc} | {m['episodes']} | {m['success_rate']:.3f} | "
+            f"{m['collision_rate']:.3f} | {m['out_of_road_rate']:.3f} | {m['time_limit_rate']:.3f} | "
+            f"{m['avg_episodic_reward']:.2f} | {m['avg_velocity']:.2f} | {m['acceleration_variance']:.2f} | "
+            f"{m['avg_completion_steps']:.1f} |"
+        )
+    return "\n".join(rows)
