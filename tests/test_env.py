@@ -223,3 +223,12 @@ def test_bad_scenario_options_raise():
 
     with pytest.raises(ValueError, match="render_mode"):
         InRampEnv(render_mode="human")  # gym.make would wrap rgb_array in HumanRendering instead
+
+
+def test_docs_tables_match_the_code():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "environment.md").read_text()
+    assert spec.feature_table_markdown() in doc
+    for env_id, (_, limit) in ENV_SPECS.items():
+        assert f"| `{env_id}` | {limit} |" in doc

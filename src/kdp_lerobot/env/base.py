@@ -297,8 +297,10 @@ class DrivingEnv(AbstractEnv):
                 if cv.prio_other > cv.prio_self:
                     other_first = True
                 elif cv.prio_other < cv.prio_self:
-                    # the minor road gives way, unless a polite driver lets a car ahead of it merge
-                    other_first = committed_o or (politeness > 0.5 and cv.kind == "merge" and t_o < t_clear - 1.0)
+                    # the minor road gives way, unless a polite driver lets a car merge that is
+                    # moving in ahead of it (never one that waits: both would wait for ever)
+                    other_first = committed_o or (politeness > 0.5 and cv.kind == "merge" and v_o > 2.0
+                                                  and t_o < t_clear - 1.0)
                 else:
                     other_first = committed_o or tk_o < ticket
                 if other_first and (committed_o or t_o < t_clear + gap_time):

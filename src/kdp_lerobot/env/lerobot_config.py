@@ -1,0 +1,53 @@
+"""``--env.type=kdp_driving`` for lerobot-eval / lerobot-train (imported by the plugin module).
+
+    lerobot-eval --policy.path=... --env.type=kdp_driving --env.task=Roundabout-v0
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from kdp_lerobot import spec
+from kdp_lerobot.env.registration import ENV_SPECS
+
+TASKS = tuple(env_id.split("/", 1)[1] for env_id in ENV_SPECS)
+
+
+@EnvConfig.register_subclass("kdp_driving")
+@dataclass
+class KDPDrivingEnv(EnvConfig):
+    """The kdp_lerobot driving scenarios. ``task`` is one of InRamp-v0, Intersection-v0, Roundabout-v0."""
+
+    task: str | None = "InRamp-v0"
+    fps: int = 10
+    episode_length: int | None = None  # None: the scenario's own max_episode_steps
+    render_mode: str = "rgb_array"
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(2,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(spec.STATE_DIM,)),
+            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(spec.LIDAR_RAYS,)),
+        }
+    )
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
+    )
+
+    def __post_init__(self):
+        if self.task not in TASKS:
+            raise ValueError(f"env.task must be one of {', '.join(TASKS)}, got {self.task!r}")
+
+    @property
+    def package_name(self) -> str:
+        return "kdp_lerobot"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        kwargs = {"render_mode": self.render_mode}
+        if self.episode_length is not None:
+            kwargs["max_episode_steps"] = self.episode_length
+        return kwargs
