@@ -145,3 +145,17 @@ def test_cli_bad_episodes(tmp_path, capsys):
     assert rec.main(["--root", str(tmp_path / "x"), "--episodes", "0"]) == 2
     assert "episodes" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_shipped_sample_dataset_loads():
+    from pathlib import Path
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(__file__).resolve().parent.parent / "datasets" / "kdp_driving_sample"
+    ds = LeRobotDataset("local/kdp_driving_sample", root=root,
+                        delta_timestamps={"action": [i / rec.FPS for i in range(8)]})
+    assert ds.num_episodes == 9
+    assert ds[0]["action"].shape == (8, 2)
+    assert set(ds.meta.tasks.index) == set(spec.TASKS.values())
+    assert (root / "README.md").exists()
