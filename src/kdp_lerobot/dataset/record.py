@@ -161,6 +161,9 @@ def record(
     dataset = LeRobotDataset.create(
         repo_id=repo_id, fps=FPS, features=dataset_features(video, image_shape), root=root,
         robot_type=ROBOT_TYPE, use_videos=video,
+        # PyAV decodes everywhere; torchcodec needs the system's FFmpeg libraries and otherwise
+        # prints a long traceback before LeRobot falls back to PyAV anyway.
+        video_backend="pyav",
     )
     expert = RuleExpert()
     summary = Summary()
@@ -228,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.push_to_hub:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        LeRobotDataset(args.repo_id, root=args.root).push_to_hub(private=args.private, tags=["kdp", "driving", "highway-env"])
+        LeRobotDataset(args.repo_id, root=args.root, video_backend="pyav").push_to_hub(private=args.private, tags=["kdp", "driving", "highway-env"])
     return 0
 
 

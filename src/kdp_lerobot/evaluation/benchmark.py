@@ -1,0 +1,215 @@
+"""``kdp-benchmark``: closed-loop metrics of any LeRobot policy checkpoint, or of the rule expert.
+
+    kdp-benchmark --policy outputs/train/kdp/checkpoints/last/pretrained_model --episodes 50
+    kdp-benchmark --policy expert --episodes 50
+
+Episodes run in waves of ``--batch-envs`` envs stepped in lockstep, so the policy sees one batched
+observation per decision (a finished env keeps feeding its last observation until the wave ends;
+its actions are discarded). Episode ``i`` of a scenario uses seed ``--seed + i`` whatever the batch
+size, so results do not depend on it. Writes ``results.json`` and ``results.md`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kdp_lerobot import spec
+from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE, EpisodeResult, markdown_table, summarize
+
+
+class ExpertActor:
+    """The rule expert behind the same interface as a policy."""
+
+    name = "expert"
+    batched = False
+
+    def __init__(self):
+        from kdp_lerobot.expert import RuleExpert
+
+        self.expert = RuleExpert()
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, envs, obs_list) -> np.ndarray:
+        return np.stack([self.expert.act(env) for env in envs])
+
+
+class PolicyActor:
+    """A LeRobot policy checkpoint with its saved pre/post-processors."""
+
+    batched = True
+
+    def __init__(self, path: str, device: str = "cpu", overrides: dict | None = None):
+        import torch
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        import lerobot_policy_kdp  # noqa: F401  (registers the kdp config)
+
+        self.torch = torch
+        cfg = PreTrainedConfig.from_pretrained(path)
+        cfg.device = device
+        for key, value in (overrides or {}).items():
+            if not hasattr(cfg, key):
+                raise ValueError(f"policy type {cfg.type!r} has no config field {key!r}")
+            setattr(cfg, key, value)
+        if overrides and hasattr(cfg, "__post_init__"):
+            cfg.__post_init__()  # re-validate after overrides
+        self.name = cfg.type
+        self.config = cfg
+        self.policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
+        self.policy.eval()
+        self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=path)
+        self.device = device
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def act(self, envs, obs_list) -> np.ndarray:
+        torch = self.torch
+        batch = {
+            "observation.state": torch.from_numpy(np.stack([o["agent_pos"] for o in obs_list])),
+            "observation.environment_state": torch.from_numpy(np.stack([o["environment_state"] for o in obs_list])),
+        }
+        with torch.inference_mode():
+            action = self.post(self.policy.select_action(self.pre(batch)))
+        return action.cpu().numpy().reshape(len(obs_list), -1)
+
+
+def run_wave(envs, actor, seeds: list[int], latencies: list[float]) -> list[EpisodeResult]:
+    """Roll out one episode per env (seeded), stepping all envs together."""
+    actor.reset()
+    obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
+    n = len(envs)
+    done = [False] * n
+    stats = [{"reward": 0.0, "steps": 0, "speeds": [], "accs": [], "info": None, "truncated": False} for _ in range(n)]
+    while not all(done):
+        t0 = time.perf_counter()
+        actions = actor.act(envs, obs)
+        latencies.append(time.perf_counter() - t0)
+        for i, env in enumerate(envs):
+            if done[i]:
+                continue
+            o, r, term, trunc, info = env.step(actions[i])
+            st = stats[i]
+            obs[i] = o
+            st["reward"] += r
+            st["steps"] += 1
+            st["speeds"].append(info["speed"])
+            st["accs"].append(info["acceleration"])
+            if term or trunc:
+                done[i] = True
+                st["info"], st["truncated"] = info, bool(trunc and not term)
+    out = []
+    for env, s, st in zip(envs, seeds, stats):
+        info = st["info"]
+        out.append(EpisodeResult(
+            scenario=env.unwrapped.scenario, seed=s, success=bool(info["is_success"]), crashed=bool(info["crashed"]),
+            out_of_road=bool(info["out_of_road"]) and not info["crashed"], time_limit=st["truncated"],
+            reward=float(st["reward"]), steps=st["steps"], mean_speed=float(np.mean(st["speeds"])),
+            acc_variance=float(np.var(st["accs"])),
+        ))
+    return out
+
+
+def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_BASE, batch_envs: int = 8,
+              progress: bool = True, max_episode_steps: int | None = None) -> dict:
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    import kdp_lerobot  # noqa: F401
+
+    if episodes < 1 or batch_envs < 1:
+        raise ValueError(f"episodes and batch_envs must be >= 1, got {episodes} and {batch_envs}")
+    width = batch_envs if actor.batched else 1
+    results: list[EpisodeResult] = []
+    latencies: dict[str, list[float]] = {}
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    t_start = time.perf_counter()
+    with tqdm(total=episodes * len(scenarios), desc=f"benchmark {actor.name}", unit="ep", disable=not progress) as bar:
+        for sc in scenarios:
+            envs = [gym.make(f"kdp_lerobot/{sc}-v0", **kwargs) for _ in range(width)]
+            lat = latencies.setdefault(sc, [])
+            for start in range(0, episodes, width):
+                seeds = [seed + i for i in range(start, min(start + width, episodes))]
+                wave = run_wave(envs[: len(seeds)], actor, seeds, lat)
+                results.extend(wave)
+                bar.update(len(wave))
+                bar.set_postfix(scenario=sc, success=f"{np.mean([r.success for r in results if r.scenario == sc]):.2f}")
+            for env in envs:
+                env.close()
+    summary = summarize(results)
+    for sc, lat in latencies.items():
+        summary[sc]["decision_latency_ms_median"] = float(np.median(lat) * 1000)
+        summary[sc]["batch_envs"] = width
+    return {
+        "policy": actor.name,
+        "summary": summary,
+        "episodes": [r.to_dict() for r in results],
+        "seeds": f"{seed}..{seed + episodes - 1} per scenario",
+        "wall_time_s": time.perf_counter() - t_start,
+        "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="kdp-benchmark", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--policy", required=True, help="a pretrained_model directory, or 'expert'")
+    p.add_argument("--label", default=None, help="name in the tables (default: the policy type)")
+    p.add_argument("--scenarios", default="all", help=f"'all' or a comma list of {', '.join(spec.SCENARIOS)}")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per scenario")
+    p.add_argument("--seed", type=int, default=EVAL_SEED_BASE, help="episode i uses seed + i (held out from recording)")
+    p.add_argument("--batch-envs", type=int, default=8, help="envs stepped together, one batched policy call")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--max-episode-steps", type=int, default=None, help="override the scenarios' time limits")
+    p.add_argument("--noise-scheduler", choices=["DDPM", "DDIM"], default=None, help="kdp/diffusion: sampler")
+    p.add_argument("--num-inference-steps", type=int, default=None, help="kdp/diffusion: denoising steps")
+    p.add_argument("--out", default=None, help="directory for results.json and results.md")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    from kdp_lerobot.dataset.record import parse_scenarios
+
+    try:
+        scenarios = parse_scenarios(args.scenarios)
+        if args.policy == "expert":
+            actor = ExpertActor()
+        else:
+            if not (Path(args.policy) / "config.json").exists():
+                raise ValueError(f"--policy {args.policy}: no config.json there (pass a pretrained_model directory or 'expert')")
+            overrides = {}
+            if args.noise_scheduler:
+                overrides["noise_scheduler_type"] = args.noise_scheduler
+            if args.num_inference_steps:
+                overrides["num_inference_steps"] = args.num_inference_steps
+            actor = PolicyActor(args.policy, args.device, overrides)
+        result = benchmark(actor, scenarios, args.episodes, args.seed, args.batch_envs, not args.no_progress,
+                           args.max_episode_steps)
+    except ValueError as err:
+        print(f"kdp-benchmark: error: {err}", file=sys.stderr)
+        return 2
+    label = args.label or result["policy"]
+    result["label"] = label
+    table = markdown_table(result["summary"], label)
+    lat = ", ".join(f"{sc} {m['decision_latency_ms_median']:.1f} ms" for sc, m in result["summary"].items())
+    print(table)
+    print(f"median time per decision call (batch of up to {result['summary'][scenarios[0]]['batch_envs']} envs): {lat}")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(result, indent=1))
+        (out / "results.md").write_text(table + "\n\n" + f"Decision call latency (median): {lat}\n")
+        print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
