@@ -7,7 +7,7 @@ import json
 import pytest
 
 from kdp_lerobot.evaluation import benchmark as bm
-from kdp_lerobot.evaluation.metrics import summarize
+from kdp_lerobot.evaluation.metrics import markdown_table, summarize
 
 
 def test_expert_benchmark_writes_json_and_markdown(tmp_path):
@@ -43,6 +43,9 @@ def test_completion_steps_count_successes_only():
     s = summarize([ep(True, 100), ep(False, 20), ep(True, 200)])["InRamp"]
     assert s["avg_completion_steps"] == 150 and s["success_rate"] == pytest.approx(2 / 3)
     assert s["collision_rate"] == pytest.approx(1 / 3)
+    none_ok = summarize([ep(False, 20)])
+    assert none_ok["InRamp"]["avg_completion_steps"] is None  # JSON null, not NaN
+    assert markdown_table(none_ok).rstrip().endswith("| n/a |")
 
 
 def test_bad_arguments(tmp_path, capsys):

@@ -3,9 +3,4 @@ policy config and the `kdp_driving` env config, so `lerobot-train`/`lerobot-eval
 
 import kdp_lerobot  # noqa: F401  (registers the gymnasium envs)
 import kdp_lerobot.env.lerobot_config  # noqa: F401  (--env.type=kdp_driving)
-
-try:
-    import kdp_lerobot.policy.configuration_kdp  # noqa: F401  (--policy.type=kdp)
-except ImportError as err:  # pragma: no cover - only while the policy package is incomplete
-    if "kdp_lerobot.policy" not in str(err):
-        raise
+import kdp_lerobot.policy.configuration_kdp  # noqa: F401  (--policy.type=kdp)

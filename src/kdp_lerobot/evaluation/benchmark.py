@@ -120,6 +120,11 @@ def run_wave(envs, actor, seeds: list[int], latencies: list[float]) -> list[Epis
     return out
 
 
+def _torch_threads() -> int | None:
+    torch = sys.modules.get("torch")
+    return torch.get_num_threads() if torch is not None else None
+
+
 def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_BASE, batch_envs: int = 8,
               progress: bool = True, max_episode_steps: int | None = None) -> dict:
     import gymnasium as gym
@@ -157,6 +162,7 @@ def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_
         "seeds": f"{seed}..{seed + episodes - 1} per scenario",
         "wall_time_s": time.perf_counter() - t_start,
         "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
+        "torch_threads": _torch_threads(),
     }
 
 
@@ -170,6 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=EVAL_SEED_BASE, help="episode i uses seed + i (held out from recording)")
     p.add_argument("--batch-envs", type=int, default=8, help="envs stepped together, one batched policy call")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads; on a shared CPU, 1 avoids oversubscription (default: torch's choice)")
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the scenarios' time limits")
     p.add_argument("--noise-scheduler", choices=["DDPM", "DDIM"], default=None, help="kdp/diffusion: sampler")
     p.add_argument("--num-inference-steps", type=int, default=None, help="kdp/diffusion: denoising steps")
@@ -178,6 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     from kdp_lerobot.dataset.record import parse_scenarios
 
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         scenarios = parse_scenarios(args.scenarios)
         if args.policy == "expert":

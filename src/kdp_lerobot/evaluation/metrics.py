@@ -71,7 +71,8 @@ def summarize(results: list[EpisodeResult]) -> dict[str, dict[str, float]]:
             "avg_episodic_reward": float(np.mean([r.reward for r in rs])),
             "avg_velocity": float(np.mean([r.mean_speed for r in rs])),
             "acceleration_variance": float(np.mean([r.acc_variance for r in rs])),
-            "avg_completion_steps": float(np.mean([r.steps for r in ok])) if ok else float("nan"),
+            # None (JSON null) when nothing succeeded: strict JSON has no NaN
+            "avg_completion_steps": float(np.mean([r.steps for r in ok])) if ok else None,
         }
     return out
 
@@ -85,6 +86,6 @@ def markdown_table(summary: dict[str, dict[str, float]], label: str | None = Non
             "| " + (f"{label} | " if label else "") + f"{sc} | {m['episodes']} | {m['success_rate']:.3f} | "
             f"{m['collision_rate']:.3f} | {m['out_of_road_rate']:.3f} | {m['time_limit_rate']:.3f} | "
             f"{m['avg_episodic_reward']:.2f} | {m['avg_velocity']:.2f} | {m['acceleration_variance']:.2f} | "
-            f"{m['avg_completion_steps']:.1f} |"
+            + (f"{m['avg_completion_steps']:.1f} |" if m["avg_completion_steps"] is not None else "n/a |")
         )
     return "\n".join(rows)

@@ -1,0 +1,310 @@
+"""Configuration of the Knowledge-Driven Diffusion Policy (KDP).
+
+LeRobot finds the policy class and the processor factory by rewriting this module's path
+(``configuration_kdp`` -> ``modeling_kdp`` / ``processor_kdp``), so the three modules must stay
+side by side with these exact names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+
+#: Model sizes of the paper's scaling study (Table "Key configurations of different model size"):
+#: preset -> (n_emb, n_head, n_layer).
+PRESETS: dict[str, tuple[int, int, int]] = {
+    "small": (128, 2, 4),
+    "medium": (256, 4, 8),
+    "large": (256, 4, 12),
+    "giant": (512, 4, 12),
+}
+#: ``preset="custom"`` means: no preset, ``n_emb``, ``n_head`` and ``n_layer`` are all given explicitly.
+CUSTOM_PRESET = "custom"
+
+_ACTIVATIONS = ("silu", "gelu", "relu")
+
+
+@PreTrainedConfig.register_subclass("kdp")
+@dataclass
+class KDPConfig(PreTrainedConfig):
+    """Configuration of :class:`~kdp_lerobot.policy.modeling_kdp.KDPPolicy`.
+
+    The denoiser is a Transformer in the style of diffusion_policy's ``TransformerForDiffusion``
+    (observations and the diffusion time as memory tokens, causal self-attention over the action
+    tokens) whose feed-forward blocks are sparse Mixture-of-Experts layers with top-k routing
+    (``use_moe=True``) or dense feed-forward blocks (``use_moe=False``, the paper's Baseline-T).
+
+    Inputs: ``observation.state`` (robot state, FeatureType.STATE) and/or
+    ``observation.environment_state`` (FeatureType.ENV, here the LiDAR). At each observation step
+    they are concatenated into one vector, so any dimensions work. Output: ``action``.
+    Images are not supported.
+
+    Model size: ``preset`` picks (n_emb, n_head, n_layer) from :data:`PRESETS` (default ``"small"``).
+    Leave ``n_emb``/``n_head``/``n_layer`` unset to take the preset's values (they are then filled in
+    and saved in ``config.json``); setting one to a different value than the preset's is an error, so a
+    config never silently means two things. Use ``preset="custom"`` with all three set for other sizes.
+    """
+
+    # ----------------------------------------------------------------------------------------------
+    # Inputs / output structure.
+    # ----------------------------------------------------------------------------------------------
+    #: Observation steps the policy conditions on (the current one and ``n_obs_steps - 1`` before it).
+    #: 2 (diffusion_policy's default) gives the denoiser one step of history, from which it can read
+    #: velocities and yaw rates of the surrounding traffic in the LiDAR that one frame cannot show.
+    n_obs_steps: int = 2
+    #: Length of the predicted action sequence (paper: H = 8). It starts at the oldest observation
+    #: step, as in LeRobot's diffusion policy; the executed actions start at index ``n_obs_steps - 1``.
+    horizon: int = 8
+    #: Actions executed before re-planning (paper: N_act = 1, i.e. one denoising run per decision).
+    n_action_steps: int = 1
+
+    #: Per feature type normalization. STATE and ENV (the LiDAR) are both min-max scaled to [-1, 1]
+    #: (LeRobot's diffusion config leaves ENV unnormalized; here it is normalized on purpose, so the
+    #: two inputs share one scale); ACTION is min-max scaled to [-1, 1], which ``clip_sample`` assumes.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+    #: Frames dropped from the end of each episode by lerobot-train's sampler. 0 keeps the final
+    #: frames (arrivals, late braking), whose action chunks are padded by repeating the last action.
+    drop_n_last_frames: int = 0
+
+    # ----------------------------------------------------------------------------------------------
+    # Transformer size.
+    # ----------------------------------------------------------------------------------------------
+    #: One of "small", "medium", "large", "giant" (see :data:`PRESETS`) or "custom".
+    preset: str = "small"
+    #: Token width. None: taken from ``preset``.
+    n_emb: int | None = None
+    #: Attention heads (must divide ``n_emb``). None: taken from ``preset``.
+    n_head: int | None = None
+    #: Decoder layers. None: taken from ``preset``.
+    n_layer: int | None = None
+    #: Dropout on attention weights and on every residual branch of the decoder layers (paper: 0.3).
+    p_drop_attn: float = 0.3
+    #: Dropout on the input and memory token embeddings.
+    p_drop_emb: float = 0.0
+    #: Causal self-attention over the action tokens (token i attends to tokens <= i).
+    causal_attn: bool = True
+
+    # ----------------------------------------------------------------------------------------------
+    # Mixture of Experts.
+    # ----------------------------------------------------------------------------------------------
+    #: True: each decoder layer's feed-forward block is a sparse MoE. False: a dense feed-forward
+    #: block of width ``top_k * expert_hidden_dim`` (= 4 * n_emb by default, diffusion_policy's width),
+    #: i.e. the paper's Baseline-T with the same backbone and the same activated parameter count.
+    use_moe: bool = True
+    #: Experts per MoE layer (paper: 8).
+    n_experts: int = 8
+    #: Experts each token is routed to (paper: K = 2).
+    top_k: int = 2
+    #: Hidden width of one expert. None: 2 * n_emb (the authors' choice).
+    expert_hidden_dim: int | None = None
+    #: Activation inside experts / the dense FFN: "silu" (default; Mixtral's choice and 3-4x cheaper
+    #: than erf-GELU on a CPU at a handful of tokens), "gelu" (diffusion_policy's) or "relu".
+    ffn_activation: str = "silu"
+    #: Weight of the load-balancing loss (Switch form N * sum_i f_i * P_i, minimum 1 when balanced).
+    lambda_balance: float = 0.01
+    #: Weight of the mutual information I(K, E) between knowledge category and expert (maximized).
+    gamma_mi: float = 0.01
+    #: Batch key holding the knowledge category K of each sample (one task per scenario). Used only by
+    #: the training loss, never at inference; when absent, the mutual-information term is zero.
+    knowledge_key: str = "task_index"
+
+    # ----------------------------------------------------------------------------------------------
+    # Noise scheduler (paper: DDPM, 100 steps, squared-cosine schedule, beta in [1e-4, 0.02]).
+    # ----------------------------------------------------------------------------------------------
+    #: "DDPM" or "DDIM" (DDIM with eta = 0, deterministic, as in LeRobot's diffusion policy).
+    noise_scheduler_type: str = "DDPM"
+    num_train_timesteps: int = 100
+    #: diffusers beta schedule name. With "squaredcos_cap_v2" diffusers ignores beta_start/beta_end.
+    beta_schedule: str = "squaredcos_cap_v2"
+    beta_start: float = 0.0001
+    beta_end: float = 0.02
+    #: "epsilon" (predict the noise) or "sample" (predict the clean action sequence).
+    prediction_type: str = "epsilon"
+    #: Clip the predicted clean sample to +-clip_sample_range at every denoising step.
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    #: Denoising steps at inference. None: ``num_train_timesteps``.
+    num_inference_steps: int | None = None
+
+    # ----------------------------------------------------------------------------------------------
+    # Loss.
+    # ----------------------------------------------------------------------------------------------
+    #: Mask the denoising loss on copy-padded actions at episode ends (needs ``action_is_pad``).
+    do_mask_loss_for_padding: bool = False
+
+    # ----------------------------------------------------------------------------------------------
+    # Training presets (used by lerobot-train unless --use_policy_training_preset=false). The batch
+    # size (paper: 64) is lerobot-train's --batch_size.
+    # ----------------------------------------------------------------------------------------------
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.95, 0.999)
+    optimizer_eps: float = 1e-8
+    #: Weight decay of weight matrices; biases, norms and positional embeddings get none.
+    optimizer_weight_decay: float = 1e-3
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_name: str = "cosine"
+    scheduler_warmup_steps: int = 500
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._resolve_preset()
+
+        if self.n_emb <= 0 or self.n_head <= 0 or self.n_layer <= 0:
+            raise ValueError(
+                f"n_emb, n_head and n_layer must be positive. Got n_emb={self.n_emb}, "
+                f"n_head={self.n_head}, n_layer={self.n_layer}."
+            )
+        if self.n_emb % self.n_head != 0:
+            raise ValueError(f"n_emb ({self.n_emb}) must be divisible by n_head ({self.n_head}).")
+        if self.n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1. Got {self.n_obs_steps}.")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1. Got {self.horizon}.")
+        if self.n_action_steps < 1:
+            raise ValueError(f"n_action_steps must be >= 1. Got {self.n_action_steps}.")
+        if self.horizon < self.n_action_steps:
+            raise ValueError(
+                f"horizon ({self.horizon}) must be >= n_action_steps ({self.n_action_steps})."
+            )
+        # The executed actions start at index n_obs_steps - 1 of the predicted sequence.
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) must be <= horizon - n_obs_steps + 1 "
+                f"({self.horizon - self.n_obs_steps + 1}): executed actions start at the current "
+                f"observation, index n_obs_steps - 1 of the predicted sequence."
+            )
+        if self.n_experts < 1:
+            raise ValueError(f"n_experts must be >= 1. Got {self.n_experts}.")
+        if not 1 <= self.top_k <= self.n_experts:
+            raise ValueError(
+                f"top_k ({self.top_k}) must be between 1 and n_experts ({self.n_experts})."
+            )
+        if self.expert_hidden_dim is None:
+            self.expert_hidden_dim = 2 * self.n_emb
+        if self.expert_hidden_dim <= 0:
+            raise ValueError(f"expert_hidden_dim must be positive. Got {self.expert_hidden_dim}.")
+        if self.ffn_activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"ffn_activation must be one of {list(_ACTIVATIONS)}. Got {self.ffn_activation!r}."
+            )
+        for name in ("p_drop_attn", "p_drop_emb"):
+            value = getattr(self, name)
+            if not 0.0 <= value < 1.0:
+                raise ValueError(f"{name} must be in [0, 1). Got {value}.")
+        for name in ("lambda_balance", "gamma_mi"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0. Got {getattr(self, name)}.")
+        if self.noise_scheduler_type not in ("DDPM", "DDIM"):
+            raise ValueError(
+                f"noise_scheduler_type must be one of ['DDPM', 'DDIM']. Got {self.noise_scheduler_type!r}."
+            )
+        if self.prediction_type not in ("epsilon", "sample"):
+            raise ValueError(
+                f"prediction_type must be one of ['epsilon', 'sample']. Got {self.prediction_type!r}."
+            )
+        if self.num_train_timesteps < 1:
+            raise ValueError(f"num_train_timesteps must be >= 1. Got {self.num_train_timesteps}.")
+        if self.num_inference_steps is not None and not (
+            1 <= self.num_inference_steps <= self.num_train_timesteps
+        ):
+            raise ValueError(
+                f"num_inference_steps must be None or between 1 and num_train_timesteps "
+                f"({self.num_train_timesteps}). Got {self.num_inference_steps}."
+            )
+        if self.clip_sample and self.clip_sample_range <= 0:
+            raise ValueError(f"clip_sample_range must be > 0. Got {self.clip_sample_range}.")
+        if self.drop_n_last_frames < 0:
+            raise ValueError(f"drop_n_last_frames must be >= 0. Got {self.drop_n_last_frames}.")
+
+    def _resolve_preset(self) -> None:
+        """Fill n_emb/n_head/n_layer from ``preset``; refuse values that contradict it."""
+        sizes = {"n_emb": self.n_emb, "n_head": self.n_head, "n_layer": self.n_layer}
+        if self.preset == CUSTOM_PRESET:
+            missing = [name for name, value in sizes.items() if value is None]
+            if missing:
+                raise ValueError(
+                    f"preset='custom' needs n_emb, n_head and n_layer; missing: {', '.join(missing)}."
+                )
+            return
+        if self.preset not in PRESETS:
+            raise ValueError(
+                f"preset must be one of {[*PRESETS, CUSTOM_PRESET]}. Got {self.preset!r}."
+            )
+        for (name, value), preset_value in zip(sizes.items(), PRESETS[self.preset], strict=True):
+            if value is None:
+                setattr(self, name, preset_value)
+            elif value != preset_value:
+                raise ValueError(
+                    f"{name}={value} conflicts with preset {self.preset!r} ({name}={preset_value}). "
+                    f"Leave {name} unset, or use preset='custom' to choose the sizes yourself."
+                )
+
+    # ----------------------------------------------------------------------------------------------
+    # LeRobot interface.
+    # ----------------------------------------------------------------------------------------------
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
+        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+
+    def validate_features(self) -> None:
+        if self.action_feature is None:
+            raise ValueError("KDP needs an 'action' output feature.")
+        if len(self.action_feature.shape) != 1:
+            raise ValueError(f"KDP needs a 1-D action feature. Got shape {tuple(self.action_feature.shape)}.")
+        if self.robot_state_feature is None and self.env_state_feature is None:
+            raise ValueError(
+                "KDP needs at least one of 'observation.state' and 'observation.environment_state' "
+                "among the input features."
+            )
+        if self.image_features:
+            raise ValueError(
+                f"KDP does not support image inputs. Got {sorted(self.image_features)}."
+            )
+        for key, ft in self.observation_features.items():
+            if len(ft.shape) != 1:
+                raise ValueError(f"KDP needs 1-D observation features. Got {key} with shape {tuple(ft.shape)}.")
+
+    @property
+    def observation_features(self) -> dict:
+        """The observation features the denoiser consumes, in concatenation order (state, then env)."""
+        features = {}
+        if self.input_features:
+            for key, ft in self.input_features.items():
+                if ft is self.robot_state_feature:
+                    features[key] = ft
+            for key, ft in self.input_features.items():
+                if ft is self.env_state_feature:
+                    features[key] = ft
+        return features
+
+    @property
+    def observation_dim(self) -> int:
+        return sum(ft.shape[0] for ft in self.observation_features.values())
+
+    @property
+    def observation_delta_indices(self) -> list:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def action_delta_indices(self) -> list:
+        return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

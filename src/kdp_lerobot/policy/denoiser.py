@@ -1,0 +1,153 @@
+"""The KDP noise-prediction network: a Transformer decoder over action tokens with MoE feed-forwards.
+
+Layout follows diffusion_policy's ``TransformerForDiffusion`` (obs_as_cond, time_as_cond, no
+condition Transformer layers):
+
+* memory tokens: [diffusion time, obs step 1, ..., obs step n_obs]. The time token is the
+  sinusoidal embedding of t; each observation step (state and LiDAR concatenated) is embedded by a
+  linear map; both get a learned position embedding and then go through a shared token-wise MLP
+  (Linear -> Mish -> Linear). Because that MLP is token-wise, the time tokens and the observation
+  tokens can be computed separately, which the inference path uses to encode an observation once per
+  decision and all time tokens once per schedule.
+* action tokens: linear embedding of the noisy actions plus a learned position embedding.
+* ``n_layer`` pre-norm decoder layers: causal self-attention over action tokens -> cross-attention
+  to the memory -> feed-forward (sparse MoE, or dense for Baseline-T). Residual branches use dropout.
+* final LayerNorm and a linear head to the action dimension (the predicted noise or sample).
+
+This module is the training path (autograd, dropout). :mod:`.fast_inference` reads the same
+parameters for the denoising loop.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
+from torch import Tensor, nn
+
+from .configuration_kdp import KDPConfig
+from .moe import DenseFFN, RouterOutput, SparseMoE
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention with one fused QKV projection and ``scaled_dot_product_attention``."""
+
+    def __init__(self, dim: int, n_head: int, p_drop: float, causal: bool):
+        super().__init__()
+        self.n_head, self.head_dim, self.p_drop, self.causal = n_head, dim // n_head, p_drop, causal
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, n, d = x.shape
+        q, k, v = self.qkv(x).view(b, n, 3, self.n_head, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        y = F.scaled_dot_product_attention(
+            q, k, v, dropout_p=self.p_drop if self.training else 0.0, is_causal=self.causal
+        )
+        return self.out(y.transpose(1, 2).reshape(b, n, d))
+
+
+class CrossAttention(nn.Module):
+    """Multi-head attention from the action tokens to the memory tokens (fused KV projection)."""
+
+    def __init__(self, dim: int, n_head: int, p_drop: float):
+        super().__init__()
+        self.n_head, self.head_dim, self.p_drop = n_head, dim // n_head, p_drop
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, memory: Tensor) -> Tensor:
+        b, n, d = x.shape
+        m = memory.shape[1]
+        q = self.q(x).view(b, n, self.n_head, self.head_dim).transpose(1, 2)
+        k, v = self.kv(memory).view(b, m, 2, self.n_head, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.p_drop if self.training else 0.0)
+        return self.out(y.transpose(1, 2).reshape(b, n, d))
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, config: KDPConfig):
+        super().__init__()
+        d, p = config.n_emb, config.p_drop_attn
+        self.ln1, self.ln2, self.ln3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.self_attn = SelfAttention(d, config.n_head, p, config.causal_attn)
+        self.cross_attn = CrossAttention(d, config.n_head, p)
+        if config.use_moe:
+            self.ffn = SparseMoE(
+                d, config.expert_hidden_dim, config.n_experts, config.top_k, config.ffn_activation
+            )
+        else:
+            # Baseline-T: one dense block as wide as the k experts a token activates.
+            self.ffn = DenseFFN(d, config.top_k * config.expert_hidden_dim, config.ffn_activation)
+        self.drop = nn.Dropout(p)
+
+    def forward(self, x: Tensor, memory: Tensor) -> tuple[Tensor, RouterOutput | None]:
+        x = x + self.drop(self.self_attn(self.ln1(x)))
+        x = x + self.drop(self.cross_attn(self.ln2(x), memory))
+        y, routing = self.ffn(self.ln3(x))
+        return x + self.drop(y), routing
+
+
+class KDPDenoiser(nn.Module):
+    """eps_theta(a_t, o, t): noisy action sequence [B, H, A] -> prediction [B, H, A]."""
+
+    def __init__(self, config: KDPConfig, obs_dim: int, action_dim: int):
+        super().__init__()
+        self.config = config
+        d = config.n_emb
+        self.n_memory = 1 + config.n_obs_steps
+        # Memory (condition) tokens.
+        self.time_emb = DiffusionSinusoidalPosEmb(d)
+        self.obs_emb = nn.Linear(obs_dim, d)
+        self.cond_pos_emb = nn.Parameter(torch.zeros(1, self.n_memory, d))
+        self.cond_encoder = nn.Sequential(nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d))
+        # Action tokens.
+        self.input_emb = nn.Linear(action_dim, d)
+        self.pos_emb = nn.Parameter(torch.zeros(1, config.horizon, d))
+        self.drop = nn.Dropout(config.p_drop_emb)
+        self.layers = nn.ModuleList(DecoderLayer(config) for _ in range(config.n_layer))
+        self.ln_f = nn.LayerNorm(d)
+        self.head = nn.Linear(d, action_dim)
+        self.apply(self._init_weights)
+        nn.init.normal_(self.pos_emb, std=0.02)
+        nn.init.normal_(self.cond_pos_emb, std=0.02)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        # diffusion_policy's TransformerForDiffusion init (which follows minGPT).
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.LayerNorm):
+            nn.init.ones_(module.weight)
+            nn.init.zeros_(module.bias)
+
+    # Memory encoding, split so the inference path can reuse the pieces.
+    def encode_time(self, timesteps: Tensor) -> Tensor:
+        """timesteps [S] -> time memory tokens [S, d]."""
+        tok = self.time_emb(timesteps.float()) + self.cond_pos_emb[0, 0]
+        return self.cond_encoder(self.drop(tok))
+
+    def encode_obs(self, obs: Tensor) -> Tensor:
+        """obs [B, n_obs, obs_dim] (normalized, state then env) -> observation memory tokens [B, n_obs, d]."""
+        tok = self.obs_emb(obs) + self.cond_pos_emb[:, 1:]
+        return self.cond_encoder(self.drop(tok))
+
+    def forward(
+        self, sample: Tensor, timesteps: Tensor, obs: Tensor
+    ) -> tuple[Tensor, list[RouterOutput]]:
+        """sample [B, H, A], timesteps [B] (int), obs [B, n_obs, obs_dim] -> (pred [B, H, A], routing).
+
+        ``routing`` holds one :class:`RouterOutput` per MoE layer (empty for the dense variant), with
+        leading shape [B, H].
+        """
+        memory = torch.cat([self.encode_time(timesteps).unsqueeze(1), self.encode_obs(obs)], dim=1)
+        x = self.drop(self.input_emb(sample) + self.pos_emb)
+        routing = []
+        for layer in self.layers:
+            x, r = layer(x, memory)
+            if r is not None:
+                routing.append(r)
+        return self.head(self.ln_f(x)), routing

@@ -1,0 +1,290 @@
+"""Knowledge-Driven Diffusion Policy (KDP) as a LeRobot policy.
+
+A diffusion policy over action sequences whose Transformer denoiser routes each token through a
+sparse Mixture of Experts (:mod:`.denoiser`, :mod:`.moe`). Training minimizes
+``L = L_denoise + lambda_balance * L_balance - gamma_mi * I(K, E)``, where K is the knowledge
+category of a sample (its scenario's ``task_index``). Inference runs a cached, low-overhead
+denoising loop (:mod:`.fast_inference`, :mod:`.sampling`) and can record expert activations
+(:meth:`KDPPolicy.capture_routing`).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from diffusers.schedulers.scheduling_ddim import DDIMScheduler
+from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import populate_queues
+from lerobot.utils.constants import ACTION
+from torch import Tensor, nn
+
+from .capture import RoutingRecorder
+from .configuration_kdp import KDPConfig
+from .denoiser import KDPDenoiser
+from .fast_inference import FastDenoiser
+from .moe import (
+    RouterOutput,
+    SparseMoE,
+    balance_loss,
+    mutual_information,
+    selection_entropy,
+    selection_fractions,
+)
+from .sampling import StepCoefficients, sample_loop, schedule_coefficients
+
+
+def make_noise_scheduler(config: KDPConfig) -> DDPMScheduler | DDIMScheduler:
+    cls = {"DDPM": DDPMScheduler, "DDIM": DDIMScheduler}[config.noise_scheduler_type]
+    return cls(
+        num_train_timesteps=config.num_train_timesteps,
+        beta_start=config.beta_start,
+        beta_end=config.beta_end,
+        beta_schedule=config.beta_schedule,
+        clip_sample=config.clip_sample,
+        clip_sample_range=config.clip_sample_range,
+        prediction_type=config.prediction_type,
+    )
+
+
+class KDPModel(nn.Module):
+    """Denoiser + noise schedule: the training loss and action generation."""
+
+    def __init__(self, config: KDPConfig):
+        super().__init__()
+        self.config = config
+        self.obs_keys = list(config.observation_features)
+        self.action_dim = config.action_feature.shape[0]
+        self.denoiser = KDPDenoiser(config, config.observation_dim, self.action_dim)
+        self.noise_scheduler = make_noise_scheduler(config)
+        self.num_inference_steps = config.num_inference_steps or config.num_train_timesteps
+        # Not a submodule: a view of the denoiser's parameters in the inference layout.
+        self.fast = FastDenoiser(self.denoiser)
+        self._coefficients: dict[int, StepCoefficients] = {}
+
+    def coefficients(self) -> StepCoefficients:
+        n = self.num_inference_steps
+        if n not in self._coefficients:
+            self._coefficients[n] = schedule_coefficients(self.noise_scheduler, n)
+        return self._coefficients[n]
+
+    def build_obs(self, batch: dict[str, Tensor]) -> Tensor:
+        """Concatenate the observation features: [B, n_obs, obs_dim]."""
+        return torch.cat([batch[k] for k in self.obs_keys], dim=-1)
+
+    # ---------------------------------------------------------------------------------------------
+    # Training.
+    # ---------------------------------------------------------------------------------------------
+    def compute_loss(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        cfg = self.config
+        obs = self.build_obs(batch)
+        actions = batch[ACTION]
+        if obs.shape[1] != cfg.n_obs_steps or actions.shape[1] != cfg.horizon:
+            raise ValueError(
+                f"Expected {cfg.n_obs_steps} observation steps and {cfg.horizon} actions per sample, got "
+                f"observations {tuple(obs.shape)} and actions {tuple(actions.shape)}. Were the dataset's "
+                "delta_timestamps built from this config?"
+            )
+        eps = torch.randn(actions.shape, device=actions.device, dtype=actions.dtype)
+        timesteps = torch.randint(
+            0, cfg.num_train_timesteps, (actions.shape[0],), device=actions.device, dtype=torch.long
+        )
+        noisy = self.noise_scheduler.add_noise(actions, eps, timesteps)
+        pred, routing = self.denoiser(noisy, timesteps, obs)
+        target = eps if cfg.prediction_type == "epsilon" else actions
+
+        err = F.mse_loss(pred, target, reduction="none")
+        if cfg.do_mask_loss_for_padding:
+            if "action_is_pad" not in batch:
+                raise ValueError("do_mask_loss_for_padding=True needs 'action_is_pad' in the batch.")
+            mask = (~batch["action_is_pad"]).unsqueeze(-1).to(err.dtype)
+            per_sample = (err * mask).sum(dim=(1, 2)) / (mask.sum(dim=(1, 2)) * err.shape[-1]).clamp_min(1)
+        else:
+            per_sample = err.mean(dim=(1, 2))
+        denoise = per_sample.mean()
+        metrics = {"denoise_loss": denoise.item()}
+
+        aux = denoise.new_zeros(())
+        if routing:
+            terms = routing_terms(routing, batch.get(cfg.knowledge_key))
+            aux = cfg.lambda_balance * terms["balance_loss"] - cfg.gamma_mi * terms["mi"]
+            metrics.update(routing_metrics(terms, routing))
+        loss = per_sample + aux if reduction == "none" else denoise + aux
+        return loss, metrics
+
+    # ---------------------------------------------------------------------------------------------
+    # Inference.
+    # ---------------------------------------------------------------------------------------------
+    def sample_actions(
+        self,
+        obs: Tensor,
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        recorder: RoutingRecorder | None = None,
+    ) -> Tensor:
+        """Full denoised action sequences [B, horizon, A] for normalized obs [B, n_obs, obs_dim]."""
+        coef = self.coefficients()
+        b = obs.shape[0]
+        if noise is None:
+            noise = torch.randn(
+                (b, self.config.horizon, self.action_dim), generator=generator, device=obs.device, dtype=obs.dtype
+            )
+        with torch.inference_mode():
+            ctx = self.fast.prepare(obs, coef.timesteps, capture=recorder is not None)
+            out = sample_loop(lambda x, i: self.fast.step(ctx, x, i), coef, noise, generator)
+        if recorder is not None:
+            recorder.add(
+                ctx.routing_weight_sums, ctx.routing_selection_sums, b, self.config.horizon * coef.num_steps
+            )
+        return out.clone()  # a normal tensor again (outside inference mode)
+
+    def sample_actions_reference(
+        self, obs: Tensor, noise: Tensor, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """The plain path: training-path denoiser in eval mode + diffusers' ``scheduler.step``.
+
+        Slow; the tests use it to check :meth:`sample_actions`.
+        """
+        was_training = self.denoiser.training
+        self.denoiser.eval()
+        try:
+            self.noise_scheduler.set_timesteps(self.num_inference_steps)
+            sample = noise
+            with torch.no_grad():
+                for t in self.noise_scheduler.timesteps:
+                    ts = torch.full((obs.shape[0],), int(t), dtype=torch.long, device=obs.device)
+                    pred, _ = self.denoiser(sample, ts, obs)
+                    sample = self.noise_scheduler.step(pred, t, sample, generator=generator).prev_sample
+        finally:
+            self.denoiser.train(was_training)
+        return sample
+
+    def generate_actions(
+        self, batch: dict[str, Tensor], noise: Tensor | None = None, recorder: RoutingRecorder | None = None
+    ) -> Tensor:
+        """Executable actions [B, n_action_steps, A] (from the current observation on)."""
+        actions = self.sample_actions(self.build_obs(batch), noise=noise, recorder=recorder)
+        start = self.config.n_obs_steps - 1
+        return actions[:, start : start + self.config.n_action_steps]
+
+
+def routing_terms(routing: list[RouterOutput], knowledge: Tensor | None) -> dict[str, Tensor]:
+    """Balance loss, I(K, E) and selection entropy, each averaged over the MoE layers."""
+    n = len(routing)
+    return {
+        "balance_loss": sum(balance_loss(r) for r in routing) / n,
+        "mi": sum(mutual_information(r, knowledge) for r in routing) / n,
+        "selection_entropy": sum(selection_entropy(r) for r in routing) / n,
+    }
+
+
+def routing_metrics(terms: dict[str, Tensor], routing: list[RouterOutput]) -> dict[str, float]:
+    """Loggable floats: the routing terms and per-expert selection fractions (mean over layers)."""
+    n_experts = routing[0].probs.shape[-1]
+    frac = torch.stack([selection_fractions(r.topk_idx, n_experts) for r in routing]).mean(dim=0)
+    metrics = {k: float(v.detach()) for k, v in terms.items()}
+    metrics.update({f"expert_frac_{i}": float(f) for i, f in enumerate(frac)})
+    metrics["expert_frac_max"] = float(frac.max())
+    metrics["expert_frac_min"] = float(frac.min())
+    return metrics
+
+
+class KDPPolicy(PreTrainedPolicy):
+    """Knowledge-Driven Diffusion Policy: a Transformer diffusion policy with MoE knowledge routing."""
+
+    config_class = KDPConfig
+    name = "kdp"
+
+    def __init__(self, config: KDPConfig, **kwargs):
+        """``dataset_stats``/``dataset_meta`` may be passed by LeRobot's factory; normalization lives
+        in the processors (:mod:`.processor_kdp`), so they are not needed here."""
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.model = KDPModel(config)
+        self._recorder: RoutingRecorder | None = None
+        self._queues: dict[str, deque] = {}
+        self.reset()
+
+    # ---------------------------------------------------------------------------------------------
+    def get_optim_params(self) -> list[dict]:
+        """Two groups, as diffusion_policy's Transformer: weight matrices decay; biases, norms and
+        position embeddings do not."""
+        decay, no_decay = [], []
+        for module in self.model.modules():
+            for name, param in module.named_parameters(recurse=False):
+                is_matrix = (isinstance(module, nn.Linear) and name == "weight") or (
+                    isinstance(module, SparseMoE) and name in ("w1", "w2")
+                )
+                (decay if is_matrix else no_decay).append(param)
+        return [{"params": decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+    def reset(self) -> None:
+        """Clear the observation and action queues; call on ``env.reset()``."""
+        self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.model.obs_keys}
+        self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
+
+    # ---------------------------------------------------------------------------------------------
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """Training loss and loggable scalars: denoise_loss, balance_loss, mi, selection_entropy,
+        expert_frac_{i}/max/min (MoE only). ``reduction="none"`` gives per-sample losses (the batch-
+        level routing terms are added to each)."""
+        return self.model.compute_loss(batch, reduction=reduction)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        """Actions [B, n_action_steps, A] (normalized). Uses the observation queues when
+        ``select_action`` filled them, else the batch itself ([B, n_obs, dim] or [B, dim])."""
+        if any(len(self._queues[k]) > 0 for k in self.model.obs_keys):
+            obs_batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in self.model.obs_keys}
+        else:
+            obs_batch = {}
+            for k in self.model.obs_keys:
+                v = batch[k]
+                obs_batch[k] = v.unsqueeze(1).expand(-1, self.config.n_obs_steps, -1) if v.ndim == 2 else v
+        return self.model.generate_actions(obs_batch, noise=noise, recorder=self._recorder)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        """One action [B, A] per observation of the batch; re-plans every ``n_action_steps`` calls.
+
+        The first observation of an episode fills the whole history (LeRobot's ``populate_queues``).
+        """
+        batch = {k: batch[k] for k in self.model.obs_keys}
+        self._queues = populate_queues(self._queues, batch)
+        if len(self._queues[ACTION]) == 0:
+            actions = self.predict_action_chunk(batch, noise=noise)
+            self._queues[ACTION].extend(actions.transpose(0, 1))
+        return self._queues[ACTION].popleft()
+
+    # ---------------------------------------------------------------------------------------------
+    @contextmanager
+    def capture_routing(self) -> Iterator[RoutingRecorder]:
+        """Record per-decision, per-layer expert weights while the block runs (see :mod:`.capture`)."""
+        if not self.config.use_moe:
+            raise ValueError("capture_routing needs a MoE policy (use_moe=True).")
+        recorder = RoutingRecorder(self.config.n_layer, self.config.n_experts, self.config.top_k)
+        previous, self._recorder = self._recorder, recorder
+        try:
+            yield recorder
+        finally:
+            self._recorder = previous
+
+
+def parameter_counts(config: KDPConfig) -> dict[str, int]:
+    """Total parameters (TP) and activated parameters per token (AP) of the denoiser.
+
+    AP = all parameters except the (n_experts - top_k) unused experts of every MoE layer (the
+    router and everything outside the MoE are shared). Built on the meta device: no memory, no time.
+    """
+    with torch.device("meta"):
+        net = KDPDenoiser(config, config.observation_dim, config.action_feature.shape[0])
+    total = sum(p.numel() for p in net.parameters())
+    inactive = sum(
+        (m.n_experts - m.top_k) * m.expert_parameter_count() for m in net.modules() if isinstance(m, SparseMoE)
+    )
+    return {"total": total, "activated": total - inactive}

@@ -1,0 +1,202 @@
+"""Sparse Mixture-of-Experts feed-forward block (Mixtral-style top-k routing) and its dense twin.
+
+Routing, per token x:  g = softmax(x W_r) over N experts,  S = top-k(g),  g~ = g|S / sum(g|S),
+y = sum_{i in S} g~_i E_i(x),  E_i(x) = W2_i act(W1_i x + b1_i) + b2_i.
+
+Implementations of the same function, one per use:
+
+* :meth:`SparseMoE.forward` - training and batched evaluation. Truly sparse: the (token, expert)
+  assignments are grouped per expert and each expert runs only on its own tokens
+  (``index_select`` -> two matmuls -> ``index_add_``), so top-2 of 8 costs about a quarter of all 8.
+* :func:`kdp_lerobot.policy.fast_inference.moe_inference` - the denoising loop, a handful of tokens
+  per call (8 per observation); see there.
+* :meth:`SparseMoE.forward_reference` - a readable loop over tokens; used only by the tests to check
+  the fast paths.
+
+Expert weights are stored stacked (``w1[N, d, h]`` ...) rather than as N ``nn.Linear`` modules so
+that every path indexes the same tensors without Python-level module lookups.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+ACTIVATIONS = {"silu": F.silu, "gelu": F.gelu, "relu": F.relu}
+
+@dataclass
+class RouterOutput:
+    """What one MoE layer's router decided for a batch of tokens (training path)."""
+
+    #: Full softmax over experts, float32, [..., N]. Carries gradient (balance and MI losses).
+    probs: Tensor
+    #: Chosen experts, [..., k].
+    topk_idx: Tensor
+    #: Renormalized weights of the chosen experts, [..., k] (sum to 1 over k).
+    topk_weight: Tensor
+
+
+class SparseMoE(nn.Module):
+    def __init__(self, dim: int, hidden: int, n_experts: int, top_k: int, activation: str = "silu"):
+        super().__init__()
+        self.dim, self.hidden, self.n_experts, self.top_k = dim, hidden, n_experts, top_k
+        self.activation_name = activation
+        self.act = ACTIVATIONS[activation]
+        # Mixtral: the router is a bias-free linear map to one logit per expert.
+        self.router = nn.Linear(dim, n_experts, bias=False)
+        self.w1 = nn.Parameter(torch.empty(n_experts, dim, hidden))
+        self.b1 = nn.Parameter(torch.zeros(n_experts, hidden))
+        self.w2 = nn.Parameter(torch.empty(n_experts, hidden, dim))
+        self.b2 = nn.Parameter(torch.zeros(n_experts, dim))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # Same init as the rest of the denoiser (diffusion_policy's TransformerForDiffusion): N(0, 0.02).
+        for w in (self.w1, self.w2, self.router.weight):
+            nn.init.normal_(w, mean=0.0, std=0.02)
+        nn.init.zeros_(self.b1)
+        nn.init.zeros_(self.b2)
+
+    def expert_parameter_count(self) -> int:
+        """Parameters of one expert (what top-k routing leaves inactive per unused expert)."""
+        return 2 * self.dim * self.hidden + self.hidden + self.dim
+
+    # ---------------------------------------------------------------------------------------------
+    # Routing.
+    # ---------------------------------------------------------------------------------------------
+    def route(self, x2d: Tensor) -> RouterOutput:
+        # Softmax in float32: the balance and MI losses take logs of (averages of) these.
+        probs = self.router(x2d).float().softmax(dim=-1)
+        topk_weight, topk_idx = probs.topk(self.top_k, dim=-1)
+        topk_weight = topk_weight / topk_weight.sum(dim=-1, keepdim=True)
+        return RouterOutput(probs=probs, topk_idx=topk_idx, topk_weight=topk_weight)
+
+    # ---------------------------------------------------------------------------------------------
+    # Training path: grouped sparse dispatch.
+    # ---------------------------------------------------------------------------------------------
+    def forward(self, x: Tensor) -> tuple[Tensor, RouterOutput]:
+        """x: [..., d] -> (y [..., d], router output with leading shape [...])."""
+        lead = x.shape[:-1]
+        x2d = x.reshape(-1, self.dim)
+        routing = self.route(x2d)
+        y = self._dispatch(x2d, routing.topk_idx, routing.topk_weight.to(x.dtype))
+        return y.view(*lead, self.dim), RouterOutput(
+            probs=routing.probs.view(*lead, self.n_experts),
+            topk_idx=routing.topk_idx.view(*lead, self.top_k),
+            topk_weight=routing.topk_weight.view(*lead, self.top_k),
+        )
+
+    def _dispatch(self, x2d: Tensor, topk_idx: Tensor, topk_weight: Tensor) -> Tensor:
+        """Run each expert on exactly the tokens routed to it and scatter-add the weighted results."""
+        k = topk_idx.shape[-1]
+        flat_expert = topk_idx.reshape(-1)  # assignment a = token * k + slot
+        order = torch.argsort(flat_expert, stable=True)
+        token_of = order // k
+        weight_of = topk_weight.reshape(-1, 1)[order]
+        counts = torch.bincount(flat_expert, minlength=self.n_experts).tolist()
+        out = torch.zeros_like(x2d)
+        start = 0
+        for e, count in enumerate(counts):
+            if count == 0:
+                continue
+            tokens = token_of[start : start + count]
+            h = self.act(torch.addmm(self.b1[e], x2d.index_select(0, tokens), self.w1[e]))
+            y = torch.addmm(self.b2[e], h, self.w2[e]) * weight_of[start : start + count]
+            out.index_add_(0, tokens, y)
+            start += count
+        return out
+
+    # ---------------------------------------------------------------------------------------------
+    # Reference path (tests only).
+    # ---------------------------------------------------------------------------------------------
+    def forward_reference(self, x: Tensor) -> Tensor:
+        """Token-by-token loop straight from the equations; slow, for checking the fast paths."""
+        x2d = x.reshape(-1, self.dim)
+        probs = torch.softmax(x2d @ self.router.weight.T, dim=-1)
+        out = torch.zeros_like(x2d)
+        for t in range(x2d.shape[0]):
+            weights, experts = probs[t].topk(self.top_k)
+            weights = weights / weights.sum()
+            for w, e in zip(weights, experts.tolist(), strict=True):
+                h = self.act(x2d[t] @ self.w1[e] + self.b1[e])
+                out[t] += w * (h @ self.w2[e] + self.b2[e])
+        return out.view_as(x)
+
+
+class DenseFFN(nn.Module):
+    """Dense feed-forward block (``use_moe=False``): Linear -> act -> Linear."""
+
+    def __init__(self, dim: int, hidden: int, activation: str = "silu"):
+        super().__init__()
+        self.dim, self.hidden = dim, hidden
+        self.act = ACTIVATIONS[activation]
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, None]:
+        return self.fc2(self.act(self.fc1(x))), None
+
+
+# -------------------------------------------------------------------------------------------------
+# Routing regularizers.
+# -------------------------------------------------------------------------------------------------
+def selection_fractions(topk_idx: Tensor, n_experts: int) -> Tensor:
+    """f_i: share of all (token, slot) assignments that went to expert i. Sums to 1. No gradient."""
+    counts = torch.bincount(topk_idx.reshape(-1), minlength=n_experts).float()
+    return counts / counts.sum().clamp_min(1.0)
+
+
+def balance_loss(routing: RouterOutput) -> Tensor:
+    """Switch-Transformer load balancing: N * sum_i f_i * P_i.
+
+    f_i (selection fractions) has no gradient, P_i (mean router probability) has, so the gradient
+    pushes probability away from over-selected experts. It equals 1 when routing is uniform. The
+    paper's entropy of the selection frequencies has no gradient (it only counts indicator values), so
+    it is logged (:func:`selection_entropy`) but not optimized.
+    """
+    n = routing.probs.shape[-1]
+    f = selection_fractions(routing.topk_idx, n)
+    p = routing.probs.reshape(-1, n).mean(dim=0)
+    return n * torch.sum(f * p)
+
+
+def selection_entropy(routing: RouterOutput) -> Tensor:
+    """Entropy (nats) of the selection fractions, -sum_i f_i log f_i; log(N) when balanced."""
+    f = selection_fractions(routing.topk_idx, routing.probs.shape[-1])
+    return -(f * torch.log(f.clamp_min(1e-12))).sum()
+
+
+def mutual_information(routing: RouterOutput, knowledge: Tensor | None) -> Tensor:
+    """I(K, E) between the knowledge category of a sample and the expert, from router probabilities.
+
+    p(K) is uniform over the categories present in the batch (as in the paper); p(E | K = j) is the
+    router probability averaged over the tokens of all samples of category j; p(E) = mean_j p(E | j);
+    I = mean_j sum_E p(E | j) log(p(E | j) / p(E)). Differentiable in the router probabilities.
+    Zero when ``knowledge`` is None or the batch holds fewer than 2 categories (I is 0 then anyway).
+
+    routing.probs: [B, ..., N]; knowledge: [B] integer categories.
+    """
+    probs = routing.probs
+    zero = probs.new_zeros(())
+    if knowledge is None:
+        return zero
+    knowledge = knowledge.reshape(-1).to(probs.device)
+    categories, inverse = torch.unique(knowledge, return_inverse=True)
+    if categories.numel() < 2:
+        return zero
+    per_sample = probs.reshape(probs.shape[0], -1, probs.shape[-1]).mean(dim=1)  # [B, N]
+    one_hot = F.one_hot(inverse, categories.numel()).to(per_sample.dtype)  # [B, J]
+    p_e_given_k = (one_hot.T @ per_sample) / one_hot.sum(dim=0)[:, None]  # [J, N]
+    p_e = p_e_given_k.mean(dim=0, keepdim=True)
+    eps = 1e-9
+    kl = (p_e_given_k * (torch.log(p_e_given_k + eps) - torch.log(p_e + eps))).sum(dim=-1)
+    return kl.mean()
+
+
+def max_mutual_information(n_categories: int, n_experts: int) -> float:
+    """Upper bound of :func:`mutual_information`: log(min(J, N))."""
+    return math.log(min(n_categories, n_experts))

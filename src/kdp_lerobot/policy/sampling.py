@@ -1,0 +1,133 @@
+"""Reverse-diffusion loop with per-step coefficients taken from a diffusers scheduler.
+
+``scheduler.step`` recomputes its coefficients from tensors, looks the previous timestep up with
+``nonzero`` and builds an output dataclass at every call; over 100 steps that Python and small-op
+overhead is comparable to a whole denoiser call of KDP-small. Here the coefficients of every step are
+read from the scheduler once (:func:`schedule_coefficients`), and each step is six in-place ops
+(:func:`sample_loop`). The update is the one diffusers implements (tests check equality, including
+the random draws, which come from the same generator in the same order):
+
+* DDPM: x0 = (x - sqrt(1 - abar_t) eps) / sqrt(abar_t), clipped; x_prev = c0 x0 + c1 x + sigma_t z,
+  with diffusers' ``fixed_small`` variance and z drawn only for t > 0.
+* DDIM (eta = 0, as LeRobot calls it): x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from diffusers.schedulers.scheduling_ddim import DDIMScheduler
+from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class StepCoefficients:
+    """Per-step scalars of one schedule, in the order the steps run."""
+
+    timesteps: tuple[int, ...]
+    sqrt_one_minus_abar: tuple[float, ...]  # sqrt(1 - abar_t)
+    sqrt_abar: tuple[float, ...]  # sqrt(abar_t)
+    c_x0: tuple[float, ...]  # weight of the predicted clean sample
+    c_x: tuple[float, ...]  # weight of the current sample (DDPM)
+    c_eps: tuple[float, ...]  # weight of the predicted noise (DDIM)
+    sigma: tuple[float, ...]  # std of the added noise
+    draws_noise: tuple[bool, ...]  # whether diffusers draws a noise sample at this step
+    prediction_type: str
+    clip_range: float | None  # None: no clipping
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.timesteps)
+
+
+def schedule_coefficients(
+    scheduler: DDPMScheduler | DDIMScheduler, num_inference_steps: int
+) -> StepCoefficients:
+    """Read the per-step update coefficients from a diffusers scheduler (calls ``set_timesteps``)."""
+    scheduler.set_timesteps(num_inference_steps)
+    cfg = scheduler.config
+    acp = scheduler.alphas_cumprod  # float32, as diffusers computes with it
+    one = torch.tensor(1.0)
+    rows: dict[str, list] = {k: [] for k in ("t", "so", "sa", "cx0", "cx", "ceps", "sig", "draw")}
+    for t_tensor in scheduler.timesteps:
+        t = int(t_tensor)
+        a_t = acp[t]
+        if isinstance(scheduler, DDIMScheduler):
+            prev = t - cfg.num_train_timesteps // scheduler.num_inference_steps
+            a_prev = acp[prev] if prev >= 0 else scheduler.final_alpha_cumprod
+            cx0, cx, ceps = a_prev**0.5, 0.0, (1 - a_prev) ** 0.5
+            sig, draw = 0.0, False  # eta = 0
+        elif isinstance(scheduler, DDPMScheduler):
+            if cfg.variance_type != "fixed_small":
+                raise ValueError(f"Only variance_type='fixed_small' is supported. Got {cfg.variance_type!r}.")
+            prev = int(scheduler.previous_timestep(t))
+            a_prev = acp[prev] if prev >= 0 else one
+            beta_prod_t, beta_prod_prev = 1 - a_t, 1 - a_prev
+            cur_alpha = a_t / a_prev
+            cur_beta = 1 - cur_alpha
+            cx0 = a_prev**0.5 * cur_beta / beta_prod_t
+            cx = cur_alpha**0.5 * beta_prod_prev / beta_prod_t
+            ceps = 0.0
+            variance = torch.clamp(beta_prod_prev / beta_prod_t * cur_beta, min=1e-20)
+            draw = t > 0
+            sig = variance**0.5 if draw else 0.0
+        else:
+            raise TypeError(f"Unsupported scheduler {type(scheduler).__name__}.")
+        rows["t"].append(t)
+        rows["draw"].append(bool(draw))
+        for key, value in zip(
+            ("so", "sa", "cx0", "cx", "ceps", "sig"),
+            ((1 - a_t) ** 0.5, a_t**0.5, cx0, cx, ceps, sig),
+            strict=True,
+        ):
+            rows[key].append(float(value))
+    return StepCoefficients(
+        timesteps=tuple(rows["t"]),
+        sqrt_one_minus_abar=tuple(rows["so"]),
+        sqrt_abar=tuple(rows["sa"]),
+        c_x0=tuple(rows["cx0"]),
+        c_x=tuple(rows["cx"]),
+        c_eps=tuple(rows["ceps"]),
+        sigma=tuple(rows["sig"]),
+        draws_noise=tuple(rows["draw"]),
+        prediction_type=cfg.prediction_type,
+        clip_range=cfg.clip_sample_range if cfg.clip_sample else None,
+    )
+
+
+def scheduler_step(coef: StepCoefficients, i: int, model_output: Tensor, sample: Tensor,
+                   generator: torch.Generator | None = None) -> Tensor:
+    """The i-th update x_t -> x_prev (same result as diffusers' ``step``, fewer ops)."""
+    if coef.prediction_type == "epsilon":
+        eps = model_output
+        x0 = torch.add(sample, eps, alpha=-coef.sqrt_one_minus_abar[i]).div_(coef.sqrt_abar[i])
+    else:  # "sample": the model predicts x0; DDIM needs the implied noise.
+        x0 = model_output.clone()
+        eps = (sample - coef.sqrt_abar[i] * x0) / coef.sqrt_one_minus_abar[i] if coef.c_eps[i] else None
+    if coef.clip_range is not None:
+        x0.clamp_(-coef.clip_range, coef.clip_range)
+    out = x0.mul_(coef.c_x0[i])
+    if coef.c_x[i]:
+        out.add_(sample, alpha=coef.c_x[i])
+    if coef.c_eps[i]:
+        out.add_(eps, alpha=coef.c_eps[i])
+    if coef.draws_noise[i]:
+        z = torch.randn(sample.shape, generator=generator, device=sample.device, dtype=sample.dtype)
+        out.add_(z, alpha=coef.sigma[i])
+    return out
+
+
+def sample_loop(
+    denoise: Callable[[Tensor, int], Tensor],
+    coef: StepCoefficients,
+    noise: Tensor,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Run the reverse process from ``noise``; ``denoise(sample, i)`` predicts at the i-th timestep."""
+    sample = noise
+    for i in range(coef.num_steps):
+        sample = scheduler_step(coef, i, denoise(sample, i), sample, generator)
+    return sample

@@ -1,0 +1,194 @@
+"""End-to-end smoke tests of the real console scripts: lerobot-train (+ resume), lerobot-eval, kdp-benchmark.
+
+Every command runs as a subprocess of the installed entry point found next to ``sys.executable``, so
+LeRobot's plugin discovery (``lerobot_policy_kdp``) is exercised exactly as a user would hit it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE_DATASET = REPO / "datasets" / "kdp_driving_sample"
+BIN = Path(sys.executable).parent
+TRAIN_STEPS = 4
+RESUME_STEPS = 6
+LOSS_KEYS = ("denoise_loss", "balance_loss", "mi", "selection_entropy", "expert_frac_max")
+PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
+# A guard against hangs only (nothing here is a timing assertion).
+HANG_GUARD_S = 300
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    # One intra-op thread: on small shared CI boxes torch's default (one thread per core) makes the
+    # tiny per-decision matmuls spin against whatever else runs there (measured ~100x slower).
+    env["OMP_NUM_THREADS"] = "1"
+    env["MKL_NUM_THREADS"] = "1"
+    env["HF_HUB_OFFLINE"] = "1"
+    env["WANDB_MODE"] = "disabled"
+    env.setdefault("SDL_VIDEODRIVER", "dummy")
+    env.setdefault("MPLBACKEND", "Agg")
+    return env
+
+
+def _run(script: str, *args: str, cwd: Path) -> str:
+    exe = BIN / script
+    assert exe.exists(), f"console script {exe} is not installed in this venv"
+    proc = subprocess.run(
+        [str(exe), *args],
+        cwd=cwd,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        timeout=HANG_GUARD_S,
+    )
+    out = proc.stdout
+    (cwd / f"{script}.log").open("a").write(out)
+    if proc.returncode != 0:
+        pytest.fail(f"{script} {' '.join(args)}\nexited {proc.returncode}; last output:\n{out[-6000:]}")
+    return out
+
+
+def _train_args(output_dir: Path) -> list[str]:
+    return [
+        "--dataset.repo_id=local/kdp_driving_sample",
+        f"--dataset.root={SAMPLE_DATASET}",
+        "--policy.type=kdp",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--steps={TRAIN_STEPS}",
+        "--batch_size=8",
+        "--num_workers=0",
+        f"--save_freq={TRAIN_STEPS}",
+        "--log_freq=2",
+        f"--output_dir={output_dir}",
+        "--wandb.enable=false",
+    ]
+
+
+def _step_of(checkpoint: Path) -> int:
+    return json.loads((checkpoint / "training_state" / "training_step.json").read_text())["step"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> dict:
+    """A kdp policy trained for a few steps by the real lerobot-train (no plugin flag needed)."""
+    base = tmp_path_factory.mktemp("cli_smoke")
+    out_dir = base / "train"  # must not exist: lerobot-train refuses to overwrite without --resume
+    log = _run("lerobot-train", *_train_args(out_dir), cwd=base)
+    checkpoint = out_dir / "checkpoints" / f"{TRAIN_STEPS:06d}"
+    return {"base": base, "out_dir": out_dir, "log": log, "checkpoint": checkpoint}
+
+
+def test_train_writes_checkpoint_and_logs_kdp_losses(trained):
+    ckpt = trained["out_dir"] / "checkpoints" / "last"
+    assert ckpt.resolve() == trained["checkpoint"].resolve()
+    model = ckpt / "pretrained_model"
+    for name in ("config.json", "model.safetensors", "train_config.json", *PROCESSOR_FILES):
+        assert (model / name).is_file(), f"missing {name} in {model}"
+    # the normalizer stats the processors load back
+    assert list(model.glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
+    assert list(model.glob("policy_postprocessor_step_*_unnormalizer_processor.safetensors"))
+    assert json.loads((model / "config.json").read_text())["type"] == "kdp"
+    assert _step_of(ckpt) == TRAIN_STEPS
+
+    log = trained["log"]
+    step_lines = [line for line in log.splitlines() if re.search(rf"step:{TRAIN_STEPS}\b", line)]
+    assert step_lines, f"no log line for step {TRAIN_STEPS}:\n{log[-3000:]}"
+    for key in LOSS_KEYS:
+        assert re.search(rf"\b{key}:[-0-9.]+", step_lines[-1]), f"{key} not logged in: {step_lines[-1]}"
+
+
+def test_resume_continues_to_a_later_step(trained):
+    # Resume a copy so the fixture's run stays at step 4 for the other tests.
+    run_dir = trained["base"] / "resume"
+    shutil.copytree(trained["out_dir"], run_dir, symlinks=True)
+    config_path = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    log = _run(
+        "lerobot-train",
+        f"--config_path={config_path}",
+        "--resume=true",
+        f"--steps={RESUME_STEPS}",
+        # train_config.json records the original output_dir; point the resumed run at the copy
+        f"--output_dir={run_dir}",
+        cwd=trained["base"],
+    )
+    last = run_dir / "checkpoints" / "last"
+    assert last.resolve() == (run_dir / "checkpoints" / f"{RESUME_STEPS:06d}").resolve()
+    assert _step_of(last) == RESUME_STEPS
+    assert (last / "pretrained_model" / "model.safetensors").is_file()
+    # it really resumed: only the steps after 4 ran (a fresh start would log step:2 and step:4 again)
+    assert re.search(rf"step:{RESUME_STEPS}\b", log)
+    assert not re.search(r"step:2\b", log), "resumed run restarted from step 0"
+    # and the original run was left alone
+    assert not (trained["out_dir"] / "checkpoints" / f"{RESUME_STEPS:06d}").exists()
+
+
+def test_lerobot_eval_on_kdp_driving_env(trained):
+    out_dir = trained["base"] / "eval"
+    log = _run(
+        "lerobot-eval",
+        f"--policy.path={trained['checkpoint'] / 'pretrained_model'}",
+        "--env.type=kdp_driving",
+        "--env.task=Roundabout-v0",
+        "--env.episode_length=10",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        "--policy.device=cpu",
+        "--policy.noise_scheduler_type=DDIM",
+        "--policy.num_inference_steps=10",
+        f"--output_dir={out_dir}",
+        cwd=trained["base"],
+    )
+    # the policy overrides given alongside --policy.path reached the loaded config
+    assert "'noise_scheduler_type': 'DDIM'" in log and "'num_inference_steps': 10" in log
+    assert "'episode_length': 10" in log
+
+    info = json.loads((out_dir / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 1
+    assert 0.0 <= overall["pc_success"] <= 100.0
+    for key in ("avg_sum_reward", "avg_max_reward", "eval_s"):
+        assert key in overall
+    assert "kdp_driving" in info["per_group"]
+    # lerobot-eval renders up to 10 episodes into <output_dir>/videos when not recording
+    assert overall["video_paths"], "no video recorded"
+    for path in overall["video_paths"]:
+        video = Path(path)
+        assert video.is_file() and video.stat().st_size > 0, video
+        assert video.is_relative_to(out_dir / "videos")
+
+
+def test_kdp_benchmark_cli(trained):
+    out_dir = trained["base"] / "bench"
+    _run(
+        "kdp-benchmark",
+        "--policy", str(trained["checkpoint"] / "pretrained_model"),
+        "--episodes", "2",
+        "--batch-envs", "2",
+        "--scenarios", "InRamp",
+        "--max-episode-steps", "10",
+        "--noise-scheduler", "DDIM",
+        "--num-inference-steps", "10",
+        "--out", str(out_dir),
+        "--no-progress",
+        cwd=trained["base"],
+    )
+    result = json.loads((out_dir / "results.json").read_text())
+    assert set(result["summary"]) == {"InRamp"}
+    summary = result["summary"]["InRamp"]
+    assert summary["episodes"] == 2
+    assert summary["batch_envs"] == 2
+    rates = ("success_rate", "collision_rate", "out_of_road_rate", "time_limit_rate")
+    assert all(0.0 <= summary[k] <= 1.0 for k in rates), summary
+    assert (out_dir / "results.md").is_file()

@@ -1,0 +1,547 @@
+"""Tests of the `kdp` policy: config, MoE paths, losses, sampler, fast inference, processors, I/O.
+
+Everything runs on synthetic data and small models (whole file well under 2 minutes on 2 cores).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+# Imported once per module: lerobot and diffusers take several seconds to import.
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.processor import PolicyProcessorPipeline
+
+from kdp_lerobot.policy import PRESETS, KDPConfig
+from kdp_lerobot.policy.denoiser import KDPDenoiser
+from kdp_lerobot.policy.fast_inference import FastDenoiser, MoEWeights, moe_inference
+from kdp_lerobot.policy.modeling_kdp import KDPPolicy, make_noise_scheduler, parameter_counts, routing_terms
+from kdp_lerobot.policy.moe import RouterOutput, SparseMoE, balance_loss, mutual_information
+from kdp_lerobot.policy.processor_kdp import make_kdp_pre_post_processors
+from kdp_lerobot.policy.sampling import sample_loop, schedule_coefficients, scheduler_step
+
+STATE_DIM, ENV_DIM, ACTION_DIM = 24, 240, 2
+ACTION_MIN = torch.tensor([-0.5, -1.0])
+ACTION_MAX = torch.tensor([0.5, 1.0])
+
+
+def features() -> dict:
+    return {
+        "input_features": {
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+            "observation.environment_state": PolicyFeature(FeatureType.ENV, (ENV_DIM,)),
+        },
+        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    }
+
+
+def make_config(**kwargs) -> KDPConfig:
+    return KDPConfig(device="cpu", **features(), **kwargs)
+
+
+def dataset_stats() -> dict:
+    return {
+        "observation.state": {
+            "min": -torch.ones(STATE_DIM) * 2,
+            "max": torch.ones(STATE_DIM) * 2,
+            "mean": torch.zeros(STATE_DIM),
+            "std": torch.ones(STATE_DIM),
+        },
+        "observation.environment_state": {
+            "min": torch.zeros(ENV_DIM),
+            "max": torch.ones(ENV_DIM),
+            "mean": torch.full((ENV_DIM,), 0.7),
+            "std": torch.full((ENV_DIM,), 0.2),
+        },
+        "action": {
+            "min": ACTION_MIN,
+            "max": ACTION_MAX,
+            "mean": torch.zeros(ACTION_DIM),
+            "std": torch.full((ACTION_DIM,), 0.3),
+        },
+    }
+
+
+def training_batch(cfg: KDPConfig, b: int = 6, seed: int = 0, with_task: bool = True) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    batch = {
+        "observation.state": torch.randn(b, cfg.n_obs_steps, STATE_DIM, generator=g),
+        "observation.environment_state": torch.rand(b, cfg.n_obs_steps, ENV_DIM, generator=g) * 2 - 1,
+        "action": torch.rand(b, cfg.horizon, ACTION_DIM, generator=g) * 2 - 1,
+        "action_is_pad": torch.zeros(b, cfg.horizon, dtype=torch.bool),
+    }
+    if with_task:
+        batch["task_index"] = torch.arange(b) % 3
+    return batch
+
+
+def raw_observation(b: int | None = None, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    lead = () if b is None else (b,)
+    return {
+        "observation.state": torch.randn(*lead, STATE_DIM, generator=g),
+        "observation.environment_state": torch.rand(*lead, ENV_DIM, generator=g),
+    }
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One intra-op thread: the models are tiny, and with 2 OpenMP threads a single busy core elsewhere
+    on a 2-core machine slows every op down many times (threads wait for each other)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def small_policy() -> KDPPolicy:
+    torch.manual_seed(0)
+    return KDPPolicy(make_config(num_inference_steps=10, noise_scheduler_type="DDIM")).eval()
+
+
+# -------------------------------------------------------------------------------------------------
+# Config.
+# -------------------------------------------------------------------------------------------------
+def test_config_defaults_and_presets():
+    cfg = make_config()
+    assert (cfg.n_emb, cfg.n_head, cfg.n_layer) == PRESETS["small"] == (128, 2, 4)
+    assert cfg.expert_hidden_dim == 256
+    assert (cfg.horizon, cfg.n_action_steps, cfg.n_obs_steps) == (8, 1, 2)
+    assert cfg.observation_delta_indices == [-1, 0]
+    assert cfg.action_delta_indices == list(range(-1, 7))
+    assert cfg.reward_delta_indices is None
+    assert {"STATE", "ENV", "ACTION"} <= set(cfg.normalization_mapping)
+    assert cfg.get_optimizer_preset().betas == (0.95, 0.999)
+    assert cfg.get_scheduler_preset().name == "cosine"
+    for name, sizes in PRESETS.items():
+        c = make_config(preset=name)
+        assert (c.n_emb, c.n_head, c.n_layer) == sizes
+    custom = make_config(preset="custom", n_emb=64, n_head=4, n_layer=2)
+    assert (custom.n_emb, custom.n_head, custom.n_layer) == (64, 4, 2)
+    assert make_config(preset="small", n_emb=128).n_emb == 128  # agreeing value is fine
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"preset": "huge"}, r"preset must be one of \['small', 'medium', 'large', 'giant', 'custom'\]"),
+        ({"n_emb": 256}, r"n_emb=256 conflicts with preset 'small' \(n_emb=128\)"),
+        ({"preset": "custom", "n_emb": 64}, r"preset='custom' needs n_emb, n_head and n_layer; missing: n_head, n_layer"),
+        ({"preset": "custom", "n_emb": 100, "n_head": 3, "n_layer": 2}, r"n_emb \(100\) must be divisible by n_head \(3\)"),
+        ({"top_k": 9}, r"top_k \(9\) must be between 1 and n_experts \(8\)"),
+        ({"top_k": 0}, r"top_k \(0\) must be between 1 and n_experts \(8\)"),
+        ({"horizon": 4, "n_action_steps": 5}, r"horizon \(4\) must be >= n_action_steps \(5\)"),
+        ({"horizon": 8, "n_action_steps": 8}, r"n_action_steps \(8\) must be <= horizon - n_obs_steps \+ 1 \(7\)"),
+        ({"n_obs_steps": 0}, r"n_obs_steps must be >= 1"),
+        ({"noise_scheduler_type": "EULER"}, r"noise_scheduler_type must be one of \['DDPM', 'DDIM'\]"),
+        ({"prediction_type": "v_prediction"}, r"prediction_type must be one of \['epsilon', 'sample'\]"),
+        ({"num_inference_steps": 101}, r"num_inference_steps must be None or between 1 and num_train_timesteps \(100\)"),
+        ({"p_drop_attn": 1.0}, r"p_drop_attn must be in \[0, 1\)"),
+        ({"lambda_balance": -1.0}, r"lambda_balance must be >= 0"),
+        ({"ffn_activation": "tanh"}, r"ffn_activation must be one of \['silu', 'gelu', 'relu'\]"),
+        ({"n_experts": 0}, r"n_experts must be >= 1"),
+    ],
+)
+def test_config_validation_errors(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make_config(**kwargs)
+
+
+def test_validate_features_errors():
+    no_action = KDPConfig(device="cpu", input_features=features()["input_features"], output_features={})
+    with pytest.raises(ValueError, match="KDP needs an 'action' output feature"):
+        no_action.validate_features()
+    no_obs = KDPConfig(device="cpu", input_features={}, output_features=features()["output_features"])
+    with pytest.raises(ValueError, match="at least one of 'observation.state' and 'observation.environment_state'"):
+        no_obs.validate_features()
+    with_image = make_config()
+    with_image.input_features["observation.image"] = PolicyFeature(FeatureType.VISUAL, (3, 8, 8))
+    with pytest.raises(ValueError, match="KDP does not support image inputs"):
+        with_image.validate_features()
+    # Either observation alone is enough; dims are read from the features.
+    only_env = KDPConfig(
+        device="cpu",
+        input_features={"observation.environment_state": PolicyFeature(FeatureType.ENV, (10,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (3,))},
+    )
+    only_env.validate_features()
+    assert only_env.observation_dim == 10
+
+
+# -------------------------------------------------------------------------------------------------
+# Shapes and parameter counts.
+# -------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("preset", ["small", "medium", "large"])
+def test_preset_shapes(preset):
+    torch.manual_seed(0)
+    cfg = make_config(preset=preset, num_inference_steps=2)
+    policy = KDPPolicy(cfg)
+    batch = training_batch(cfg, b=2)
+    loss, metrics = policy.forward(batch)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert metrics["denoise_loss"] > 0
+    policy.eval()
+    actions = policy.predict_action_chunk({k: batch[k] for k in ("observation.state", "observation.environment_state")})
+    assert actions.shape == (2, cfg.n_action_steps, ACTION_DIM)
+
+
+def test_parameter_counts():
+    counts = {p: parameter_counts(make_config(preset=p)) for p in PRESETS}
+    dense = {p: parameter_counts(make_config(preset=p, use_moe=False)) for p in PRESETS}
+    for p, c in counts.items():
+        cfg = make_config(preset=p)
+        expert = 2 * cfg.n_emb * cfg.expert_hidden_dim + cfg.expert_hidden_dim + cfg.n_emb
+        assert c["total"] - c["activated"] == cfg.n_layer * (cfg.n_experts - cfg.top_k) * expert
+        # Dense twin (FFN width top_k * expert hidden) activates as many parameters, except the router
+        # and the k - 1 extra output biases of the k active experts.
+        per_layer = cfg.n_emb * cfg.n_experts + (cfg.top_k - 1) * cfg.n_emb
+        assert c["activated"] - dense[p]["total"] == cfg.n_layer * per_layer
+        assert dense[p]["total"] == dense[p]["activated"]
+    # Giant's dense twin is the paper's Baseline-T (52.69 M).
+    assert dense["giant"]["total"] / 1e6 == pytest.approx(52.69, abs=0.05)
+    assert counts["small"]["total"] < counts["medium"]["total"] < counts["large"]["total"] < counts["giant"]["total"]
+
+
+# -------------------------------------------------------------------------------------------------
+# MoE.
+# -------------------------------------------------------------------------------------------------
+def _moe(seed: int = 0, d: int = 32, n: int = 8, k: int = 2) -> SparseMoE:
+    torch.manual_seed(seed)
+    moe = SparseMoE(d, 2 * d, n, k)
+    with torch.no_grad():  # larger weights than the 0.02 init so that errors would show
+        for p in moe.parameters():
+            p.normal_(0, 0.3)
+    return moe
+
+
+def test_moe_training_path_matches_reference():
+    moe = _moe()
+    x = torch.randn(3, 8, 32, requires_grad=True)
+    y, routing = moe(x)
+    ref = moe.forward_reference(x)
+    torch.testing.assert_close(y, ref, atol=1e-5, rtol=1e-5)
+    assert routing.probs.shape == (3, 8, 8) and routing.topk_idx.shape == (3, 8, 2)
+    torch.testing.assert_close(routing.topk_weight.sum(-1), torch.ones(3, 8))
+    # Same gradients as the reference loop, for inputs and every parameter (router included).
+    g = torch.randn_like(y)
+    grads = torch.autograd.grad((y * g).sum(), [x, *moe.parameters()])
+    ref_grads = torch.autograd.grad((ref * g).sum(), [x, *moe.parameters()])
+    for a, b in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("strategy", ["auto", "sparse", "dense", "gather"])
+@pytest.mark.parametrize("n_tokens", [8, 96])
+def test_moe_inference_matches_reference(strategy, n_tokens):
+    moe = _moe(seed=1)
+    x = torch.randn(n_tokens, 32)
+    ref = moe.forward_reference(x)
+    with torch.inference_mode():
+        mw = MoEWeights.from_module(moe)
+        y, idx, weight = moe_inference(x, mw, strategy=strategy)
+        base = torch.randn(n_tokens, 32)
+        y_into, _, _ = moe_inference(x, mw, out=base.clone(), strategy=strategy)
+    torch.testing.assert_close(y, ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(y_into, base + ref, atol=1e-5, rtol=1e-5)
+    routing = moe.route(x)
+    assert torch.equal(idx, routing.topk_idx)
+    torch.testing.assert_close(weight, routing.topk_weight, atol=1e-6, rtol=1e-5)
+
+
+def test_sparse_training_moe_is_cheaper_than_all_experts():
+    """Top-2 of 8 runs each expert on its own tokens only: far fewer FLOPs than all 8 (timing is the
+    benchmark's job; here the work is counted via the rows each expert processes)."""
+    moe = _moe(d=16)
+    x = torch.randn(64 * 8, 16)
+    rows = []
+    original = torch.Tensor.index_select
+
+    def counting(self, dim, index):
+        rows.append(index.numel())
+        return original(self, dim, index)
+
+    torch.Tensor.index_select = counting
+    try:
+        moe(x)
+    finally:
+        torch.Tensor.index_select = original
+    assert sum(rows) == x.shape[0] * moe.top_k  # each token processed by exactly k experts
+
+
+def test_router_gradients_from_balance_and_mi():
+    torch.manual_seed(0)
+    cfg = make_config(p_drop_attn=0.0)
+    net = KDPDenoiser(cfg, cfg.observation_dim, ACTION_DIM)
+    batch = training_batch(cfg, b=6)
+    obs = torch.cat([batch["observation.state"], batch["observation.environment_state"]], -1)
+    _, routing = net(batch["action"], torch.randint(0, 100, (6,)), obs)
+    assert len(routing) == cfg.n_layer
+    routers = [layer.ffn.router.weight for layer in net.layers]
+    for term in ("balance_loss", "mi"):
+        terms = routing_terms(routing, batch["task_index"])
+        grads = torch.autograd.grad(terms[term], routers, retain_graph=True)
+        for g in grads:
+            assert torch.isfinite(g).all() and g.abs().sum() > 0, term
+
+
+def test_mutual_information_values():
+    n = 4
+    # Category j always routes to expert j: I = log(J) = H(K).
+    probs = torch.eye(n)[torch.tensor([0, 1, 2, 0, 1, 2])].unsqueeze(1).repeat(1, 8, 1)
+    routing = RouterOutput(probs=probs, topk_idx=probs.argmax(-1, keepdim=True), topk_weight=torch.ones(6, 8, 1))
+    k = torch.tensor([0, 1, 2, 0, 1, 2])
+    assert float(mutual_information(routing, k)) == pytest.approx(math.log(3), abs=1e-6)
+    # Routing independent of the category: I = 0.
+    flat = RouterOutput(probs=torch.full((6, 8, n), 1 / n), topk_idx=torch.zeros(6, 8, 1, dtype=torch.long),
+                        topk_weight=torch.ones(6, 8, 1))
+    assert float(mutual_information(flat, k)) == pytest.approx(0.0, abs=1e-6)
+    # Skipped without labels or with one category.
+    assert float(mutual_information(routing, None)) == 0.0
+    assert float(mutual_information(routing, torch.zeros(6, dtype=torch.long))) == 0.0
+    # Balance loss: 1 when uniform, N * max when collapsed onto one expert.
+    uniform_idx = torch.arange(6 * 8).remainder(n).view(6, 8, 1)
+    uniform = RouterOutput(probs=torch.full((6, 8, n), 1 / n), topk_idx=uniform_idx, topk_weight=torch.ones(6, 8, 1))
+    assert float(balance_loss(uniform)) == pytest.approx(1.0)
+    collapsed = RouterOutput(probs=torch.eye(n)[torch.zeros(6, 8, dtype=torch.long)],
+                             topk_idx=torch.zeros(6, 8, 1, dtype=torch.long), topk_weight=torch.ones(6, 8, 1))
+    assert float(balance_loss(collapsed)) == pytest.approx(n)
+
+
+def test_forward_metrics():
+    torch.manual_seed(0)
+    policy = KDPPolicy(make_config())
+    cfg = policy.config
+    loss, metrics = policy.forward(training_batch(cfg))
+    for key in ("denoise_loss", "balance_loss", "mi", "selection_entropy", "expert_frac_max", "expert_frac_min"):
+        assert isinstance(metrics[key], float), key
+    assert sum(metrics[f"expert_frac_{i}"] for i in range(cfg.n_experts)) == pytest.approx(1.0)
+    assert 0 < metrics["selection_entropy"] <= math.log(cfg.n_experts) + 1e-6
+    expected = metrics["denoise_loss"] + cfg.lambda_balance * metrics["balance_loss"] - cfg.gamma_mi * metrics["mi"]
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+    _, no_task = policy.forward(training_batch(cfg, with_task=False))
+    assert no_task["mi"] == 0.0
+    per_sample, _ = policy.forward(training_batch(cfg), reduction="none")
+    assert per_sample.shape == (6,)
+
+
+def test_overfit_tiny_batch():
+    torch.manual_seed(0)
+    cfg = make_config(p_drop_attn=0.0)
+    policy = KDPPolicy(cfg)
+    batch = training_batch(cfg, b=8)
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
+    losses = []
+    for _ in range(200):
+        loss, metrics = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(metrics["denoise_loss"])
+    first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
+    assert last < 0.6 * first, (first, last)
+
+
+def test_optim_param_groups_cover_all_parameters():
+    policy = KDPPolicy(make_config())
+    groups = policy.get_optim_params()
+    ids = [id(p) for g in groups for p in g["params"]]
+    assert len(ids) == len(set(ids)) == len(list(policy.parameters()))
+    assert groups[1]["weight_decay"] == 0.0
+
+
+# -------------------------------------------------------------------------------------------------
+# Sampler and fast inference.
+# -------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("scheduler_type", "steps", "prediction_type"),
+    [("DDPM", 100, "epsilon"), ("DDPM", 10, "epsilon"), ("DDIM", 10, "epsilon"), ("DDPM", 20, "sample"),
+     ("DDIM", 10, "sample")],
+)
+def test_sampler_matches_diffusers(scheduler_type, steps, prediction_type):
+    cfg = make_config(noise_scheduler_type=scheduler_type, num_inference_steps=steps, prediction_type=prediction_type)
+
+    def model(sample, t):  # any deterministic function of (sample, t)
+        return torch.tanh(1.7 * sample + 0.01 * t) * 1.3
+
+    sched = make_noise_scheduler(cfg)
+    coef = schedule_coefficients(make_noise_scheduler(cfg), steps)
+    noise = torch.randn(3, 8, 2, generator=torch.Generator().manual_seed(3))
+    # Single steps.
+    sched.set_timesteps(steps)
+    for i, t in enumerate(sched.timesteps):
+        x = torch.randn(3, 8, 2)
+        ours = scheduler_step(coef, i, model(x, int(t)), x, torch.Generator().manual_seed(i))
+        theirs = sched.step(model(x, int(t)), t, x, generator=torch.Generator().manual_seed(i)).prev_sample
+        torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-5)
+    # Whole loop, same generator, same draws.
+    g = torch.Generator().manual_seed(7)
+    x = noise
+    for t in sched.timesteps:
+        x = sched.step(model(x, int(t)), t, x, generator=g).prev_sample
+    ours = sample_loop(lambda s, i: model(s, coef.timesteps[i]), coef, noise, torch.Generator().manual_seed(7))
+    torch.testing.assert_close(ours, x, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("use_moe", [True, False])
+def test_fast_denoiser_matches_training_path(use_moe):
+    torch.manual_seed(0)
+    cfg = make_config(use_moe=use_moe)
+    net = KDPDenoiser(cfg, cfg.observation_dim, ACTION_DIM)
+    with torch.no_grad():  # non-trivial weights everywhere (biases and LN affine included)
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    net.eval()
+    fast = FastDenoiser(net)
+    b = 3
+    obs = torch.randn(b, cfg.n_obs_steps, cfg.observation_dim)
+    timesteps = (99, 57, 3, 0)
+    ctx = fast.prepare(obs, timesteps)
+    for strategy in (["auto", "sparse", "dense", "gather"] if use_moe else ["auto"]):
+        fast.moe_strategy = strategy
+        for i, t in enumerate(timesteps):
+            x = torch.randn(b, cfg.horizon, ACTION_DIM)
+            with torch.no_grad():
+                ref, _ = net(x, torch.full((b,), t), obs)
+            torch.testing.assert_close(fast.step(ctx, x, i), ref, atol=1e-5, rtol=1e-4)
+
+
+def test_fast_weights_follow_parameter_updates(small_policy):
+    policy = KDPPolicy(make_config(num_inference_steps=5, noise_scheduler_type="DDIM")).eval()
+    obs = torch.randn(2, 2, STATE_DIM + ENV_DIM)
+    noise = torch.randn(2, 8, 2)
+    before = policy.model.sample_actions(obs, noise=noise)
+    with torch.no_grad():
+        policy.model.denoiser.head.bias.add_(0.5)  # in-place, as an optimizer step does
+    after = policy.model.sample_actions(obs, noise=noise)
+    reference = policy.model.sample_actions_reference(obs, noise)
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, reference, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize(("scheduler_type", "steps"), [("DDPM", None), ("DDIM", 10)])
+def test_fast_sampling_matches_reference_sampling(scheduler_type, steps):
+    torch.manual_seed(0)
+    policy = KDPPolicy(make_config(noise_scheduler_type=scheduler_type, num_inference_steps=steps)).eval()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    obs = torch.randn(2, 2, STATE_DIM + ENV_DIM)
+    noise = torch.randn(2, 8, 2)
+    fast = policy.model.sample_actions(obs, noise=noise, generator=torch.Generator().manual_seed(5))
+    ref = policy.model.sample_actions_reference(obs, noise, generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(fast, ref, atol=1e-4, rtol=1e-4)
+
+
+def test_batched_decisions_equal_single_decisions(small_policy):
+    obs = torch.randn(5, 2, STATE_DIM + ENV_DIM)
+    noise = torch.randn(5, 8, 2)
+    batched = small_policy.model.sample_actions(obs, noise=noise)  # DDIM: deterministic given noise
+    for i in range(5):
+        single = small_policy.model.sample_actions(obs[i : i + 1], noise=noise[i : i + 1])
+        torch.testing.assert_close(batched[i : i + 1], single, atol=1e-5, rtol=1e-4)
+
+
+# -------------------------------------------------------------------------------------------------
+# Policy API, processors, I/O.
+# -------------------------------------------------------------------------------------------------
+def test_select_action_through_processors_in_range():
+    torch.manual_seed(0)
+    cfg = make_config()  # DDPM, 100 steps
+    policy = KDPPolicy(cfg).eval()
+    pre, post = make_kdp_pre_post_processors(cfg, dataset_stats())
+    policy.reset()
+    for step in range(3):
+        action = post(policy.select_action(pre(raw_observation(seed=step))))
+        assert action.shape == (1, ACTION_DIM)
+        assert torch.isfinite(action).all()
+        assert (action >= ACTION_MIN - 1e-6).all() and (action <= ACTION_MAX + 1e-6).all()
+    # Batched observations (e.g. vectorized envs): one action each.
+    policy.reset()
+    actions = post(policy.select_action(pre(raw_observation(b=16))))
+    assert actions.shape == (16, ACTION_DIM)
+    assert (actions >= ACTION_MIN - 1e-6).all() and (actions <= ACTION_MAX + 1e-6).all()
+
+
+def test_task_index_passes_through_preprocessor():
+    cfg = make_config()
+    pre, _ = make_kdp_pre_post_processors(cfg, dataset_stats())
+    batch = training_batch(cfg, b=4)
+    out = pre(batch)
+    assert torch.equal(out["task_index"], batch["task_index"])
+    # The normalized env state is no longer in [0, 1] units: it was min-max scaled.
+    torch.testing.assert_close(
+        out["observation.environment_state"], batch["observation.environment_state"] * 2 - 1
+    )
+
+
+def test_save_load_round_trip(tmp_path):
+    torch.manual_seed(0)
+    cfg = make_config(preset="custom", n_emb=64, n_head=2, n_layer=2, num_inference_steps=10)
+    policy = KDPPolicy(cfg)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    policy.eval()
+    pre, post = make_kdp_pre_post_processors(cfg, dataset_stats())
+    policy.save_pretrained(tmp_path)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+
+    loaded = KDPPolicy.from_pretrained(tmp_path)
+    assert loaded.config.n_emb == 64 and loaded.config.preset == "custom"
+    pre2 = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
+    post2 = PolicyProcessorPipeline.from_pretrained(
+        tmp_path, config_filename="policy_postprocessor.json",
+        to_transition=post.to_transition, to_output=post.to_output,
+    )
+
+    def act(p, pre_, post_):
+        p.reset()
+        torch.manual_seed(11)
+        return torch.cat([post_(p.select_action(pre_(raw_observation(seed=s)))) for s in range(3)])
+
+    torch.testing.assert_close(act(loaded, pre2, post2), act(policy, pre, post))
+
+
+def test_lerobot_factory_finds_the_policy():
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    assert get_policy_class("kdp") is KDPPolicy
+    pre, post = make_pre_post_processors(make_config(), dataset_stats=dataset_stats())
+    assert pre(raw_observation())["observation.state"].shape == (1, STATE_DIM)
+
+
+def test_capture_routing(small_policy):
+    policy = small_policy
+    cfg = policy.config
+    policy.reset()
+    obs = {k: v for k, v in raw_observation(b=2).items()}
+    policy.select_action(obs)  # outside: nothing recorded
+    with policy.capture_routing() as rec:
+        for _ in range(3):
+            policy.select_action(obs)
+    policy.select_action(obs)
+    assert len(rec) == 3
+    weights, selection = rec.stack(), rec.stack("selection")
+    assert weights.shape == selection.shape == (3, 2, cfg.n_layer, cfg.n_experts)
+    torch.testing.assert_close(weights.sum(-1), torch.ones(3, 2, cfg.n_layer))
+    torch.testing.assert_close(selection.sum(-1), torch.full((3, 2, cfg.n_layer), float(cfg.top_k)))
+    assert (weights >= 0).all() and (weights <= selection + 1e-6).all()
+    assert policy._recorder is None
+
+
+def test_dense_variant():
+    torch.manual_seed(0)
+    cfg = make_config(use_moe=False, num_inference_steps=5, noise_scheduler_type="DDIM")
+    policy = KDPPolicy(cfg)
+    assert not any(isinstance(m, SparseMoE) for m in policy.modules())
+    loss, metrics = policy.forward(training_batch(cfg))
+    assert torch.isfinite(loss) and set(metrics) == {"denoise_loss"}
+    policy.eval()
+    assert policy.select_action(raw_observation(b=3)).shape == (3, ACTION_DIM)
+    with pytest.raises(ValueError, match="capture_routing needs a MoE policy"):
+        with policy.capture_routing():
+            pass

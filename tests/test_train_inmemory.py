@@ -1,0 +1,75 @@
+"""kdp-train: its in-memory windows equal LeRobot's delta_timestamps, and it writes usable checkpoints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from kdp_lerobot.policy.train_inmemory import WindowSampler, load_columns, main, parse_overrides
+
+SAMPLE = Path(__file__).resolve().parent.parent / "datasets" / "kdp_driving_sample"
+REPO = "local/kdp_driving_sample"
+
+
+def test_windows_match_lerobot_delta_timestamps():
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    obs_d, act_d = [-1, 0], list(range(-1, 7))
+    fps = 10
+    ds = LeRobotDataset(REPO, root=SAMPLE, video_backend="pyav", delta_timestamps={
+        "observation.state": [d / fps for d in obs_d],
+        "observation.environment_state": [d / fps for d in obs_d],
+        "action": [d / fps for d in act_d]})
+    _, cols = load_columns(REPO, SAMPLE)
+    sampler = WindowSampler(cols, cols["episode_index"].numpy(), obs_d, act_d)
+    ep0 = ds.meta.episodes[0]
+    picks = [0, 1, 5, ep0["dataset_to_index"] - 1, ep0["dataset_to_index"], ep0["dataset_to_index"] - 3,
+             len(cols["action"]) - 1]
+    for i in picks:
+        idx = torch.tensor([i])
+        obs_idx, obs_pad = sampler._window(idx, sampler.obs_deltas)
+        act_idx, act_pad = sampler._window(idx, sampler.action_deltas)
+        item = ds[i]
+        np.testing.assert_allclose(cols["observation.state"][obs_idx[0]].numpy(), item["observation.state"].numpy())
+        np.testing.assert_allclose(cols["action"][act_idx[0]].numpy(), item["action"].numpy())
+        assert act_pad[0].tolist() == item["action_is_pad"].tolist()
+        assert obs_pad[0].tolist() == item["observation.state_is_pad"].tolist()
+
+
+def test_drop_last_frames_excludes_episode_ends():
+    _, cols = load_columns(REPO, SAMPLE)
+    ep = cols["episode_index"].numpy()
+    s = WindowSampler(cols, ep, [0], [0], drop_n_last_frames=7)
+    ends = np.flatnonzero(np.diff(ep)) .tolist() + [len(ep) - 1]
+    assert not set(ends) & set(s.candidates.tolist())
+    assert len(s.candidates) == len(ep) - 7 * len(ends)
+
+
+def test_overrides_parse_json_values():
+    assert parse_overrides(["use_moe=false", "preset=small", "down_dims=[64,128]", "lr=1e-4"]) == {
+        "use_moe": False, "preset": "small", "down_dims": [64, 128], "lr": 1e-4}
+    with pytest.raises(ValueError, match="key=value"):
+        parse_overrides(["nonsense"])
+
+
+def test_train_a_few_steps_and_act(tmp_path):
+    out = tmp_path / "run"
+    assert main(["--dataset-root", str(SAMPLE), "--steps", "3", "--batch-size", "8", "--log-freq", "1",
+                 "--output-dir", str(out), "--no-progress", "--policy", "num_inference_steps=5",
+                 "noise_scheduler_type=DDIM"]) == 0
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
+                 "kdp_train.json"):
+        assert (ckpt / name).exists(), name
+    assert len((out / "train_log.jsonl").read_text().splitlines()) == 3
+    from kdp_lerobot.evaluation.benchmark import PolicyActor
+
+    actor = PolicyActor(str(ckpt))
+    obs = {"agent_pos": np.zeros(24, np.float32), "environment_state": np.ones(240, np.float32)}
+    action = actor.act([None, None], [obs, obs])
+    assert action.shape == (2, 2) and np.all(np.isfinite(action))
+    # an existing output dir is refused
+    assert main(["--dataset-root", str(SAMPLE), "--steps", "1", "--output-dir", str(out), "--no-progress"]) == 2
