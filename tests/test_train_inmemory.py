@@ -55,16 +55,22 @@ def test_overrides_parse_json_values():
         parse_overrides(["nonsense"])
 
 
-def test_train_a_few_steps_and_act(tmp_path):
-    out = tmp_path / "run"
-    assert main(["--dataset-root", str(SAMPLE), "--steps", "3", "--batch-size", "8", "--log-freq", "1",
-                 "--output-dir", str(out), "--no-progress", "--policy", "num_inference_steps=5",
-                 "noise_scheduler_type=DDIM"]) == 0
-    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "run"
+    rc = main(["--dataset-root", str(SAMPLE), "--steps", "3", "--batch-size", "8", "--log-freq", "1",
+               "--output-dir", str(out), "--no-progress", "--policy", "num_inference_steps=5",
+               "noise_scheduler_type=DDIM"])
+    assert rc == 0
+    return out
+
+
+def test_train_a_few_steps_and_act(tiny_run):
+    ckpt = tiny_run / "checkpoints" / "last" / "pretrained_model"
     for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
                  "kdp_train.json"):
         assert (ckpt / name).exists(), name
-    assert len((out / "train_log.jsonl").read_text().splitlines()) == 3
+    assert len((tiny_run / "train_log.jsonl").read_text().splitlines()) == 3
     from kdp_lerobot.evaluation.benchmark import PolicyActor
 
     actor = PolicyActor(str(ckpt))
@@ -72,4 +78,32 @@ def test_train_a_few_steps_and_act(tmp_path):
     action = actor.act([None, None], [obs, obs])
     assert action.shape == (2, 2) and np.all(np.isfinite(action))
     # an existing output dir is refused
-    assert main(["--dataset-root", str(SAMPLE), "--steps", "1", "--output-dir", str(out), "--no-progress"]) == 2
+    assert main(["--dataset-root", str(SAMPLE), "--steps", "1", "--output-dir", str(tiny_run), "--no-progress"]) == 2
+
+
+def test_activation_analysis_writes_plots_and_gif(tiny_run, tmp_path):
+    import json
+
+    from kdp_lerobot.evaluation.analysis import main as analyze_main
+
+    ckpt = tiny_run / "checkpoints" / "last" / "pretrained_model"
+    out = tmp_path / "figs"
+    # the time limit keeps the untrained policy's episodes short
+    import gymnasium as gym
+
+    from kdp_lerobot.env import ENV_SPECS
+
+    for env_id in ENV_SPECS:
+        gym.registry[env_id].max_episode_steps = 6
+    try:
+        assert analyze_main(["--policy", str(ckpt), "--episodes", "2", "--scenarios", "InRamp,Intersection",
+                             "--out", str(out), "--no-progress"]) == 0
+    finally:
+        for env_id, (_, limit) in ENV_SPECS.items():
+            gym.registry[env_id].max_episode_steps = limit
+    for name in ("temporal_activation.png", "scenario_activation.png", "rollout_inramp.gif", "activation.json"):
+        assert (out / name).stat().st_size > 0, name
+    data = json.loads((out / "activation.json").read_text())
+    mean = np.array(data["scenario_mean"]["InRamp"])
+    assert mean.shape == (8,) and mean.sum() == pytest.approx(1.0, abs=1e-4)  # renormalized top-k weights
+    assert len(data["temporal_first_episode"]["Intersection"]) <= 6
