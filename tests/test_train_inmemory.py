@@ -107,3 +107,12 @@ def test_activation_analysis_writes_plots_and_gif(tiny_run, tmp_path):
     mean = np.array(data["scenario_mean"]["InRamp"])
     assert mean.shape == (8,) and mean.sum() == pytest.approx(1.0, abs=1e-4)  # renormalized top-k weights
     assert len(data["temporal_first_episode"]["Intersection"]) <= 6
+
+
+def test_single_frame_observations_when_no_obs_deltas():
+    """Policies without observation_delta_indices (ACT) get frames without a time axis."""
+    _, cols = load_columns(REPO, SAMPLE)
+    s = WindowSampler(cols, cols["episode_index"].numpy(), None, list(range(8)))
+    b = s.batch(4, torch.Generator().manual_seed(0))
+    assert b["observation.state"].shape == (4, 24) and "observation.state_is_pad" not in b
+    assert b["action"].shape == (4, 8, 2) and b["action_is_pad"].shape == (4, 8)

@@ -58,7 +58,8 @@ class WindowSampler:
             usable[s:max(s, e - drop_n_last_frames)] = True
         self.first, self.last = torch.from_numpy(first), torch.from_numpy(last)
         self.candidates = torch.from_numpy(np.flatnonzero(usable))
-        self.obs_deltas = torch.tensor(list(obs_deltas) if obs_deltas is not None else [0])
+        # None (e.g. ACT): single frames without a time axis, as LeRobot gives without delta_timestamps
+        self.obs_deltas = torch.tensor(list(obs_deltas)) if obs_deltas is not None else None
         self.action_deltas = torch.tensor(list(action_deltas))
         self.obs_keys = [k for k in columns if k.startswith("observation.")]
 
@@ -69,11 +70,14 @@ class WindowSampler:
 
     def batch(self, size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
         idx = self.candidates[torch.randint(len(self.candidates), (size,), generator=generator)]
-        obs_idx, obs_pad = self._window(idx, self.obs_deltas)
         act_idx, act_pad = self._window(idx, self.action_deltas)
-        out = {k: self.columns[k][obs_idx] for k in self.obs_keys}
-        for k in self.obs_keys:
-            out[f"{k}_is_pad"] = obs_pad
+        if self.obs_deltas is None:
+            out = {k: self.columns[k][idx] for k in self.obs_keys}
+        else:
+            obs_idx, obs_pad = self._window(idx, self.obs_deltas)
+            out = {k: self.columns[k][obs_idx] for k in self.obs_keys}
+            for k in self.obs_keys:
+                out[f"{k}_is_pad"] = obs_pad
         out["action"] = self.columns["action"][act_idx]
         out["action_is_pad"] = act_pad
         for k in ("task_index", "episode_index", "index"):
