@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     from kdp_lerobot.dataset.record import parse_scenarios
-    from kdp_lerobot.evaluation.benchmark import PolicyActor
+    from kdp_lerobot.evaluation.benchmark import load_policy_actor
 
     if args.threads:
         import torch
@@ -163,14 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {args.episodes}")
-        if not (Path(args.policy) / "config.json").exists():
-            raise ValueError(f"--policy {args.policy}: no config.json there")
-        overrides = {}
-        if args.noise_scheduler:
-            overrides["noise_scheduler_type"] = args.noise_scheduler
-        if args.num_inference_steps:
-            overrides["num_inference_steps"] = args.num_inference_steps
-        actor = PolicyActor(args.policy, "cpu", overrides)
+        actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps)
         result = analyze(actor, parse_scenarios(args.scenarios), args.episodes, Path(args.out), args.seed,
                          gif=not args.no_gif, progress=not args.no_progress)
     except ValueError as err:

@@ -84,6 +84,19 @@ class PolicyActor:
         return action.cpu().numpy().reshape(len(obs_list), -1)
 
 
+def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | None = None,
+                      num_inference_steps: int | None = None) -> PolicyActor:
+    """A checkpoint directory as an actor, with the sampler overrides the CLIs offer."""
+    if not (Path(path) / "config.json").exists():
+        raise ValueError(f"--policy {path}: no config.json there (pass a pretrained_model directory)")
+    overrides = {}
+    if noise_scheduler:
+        overrides["noise_scheduler_type"] = noise_scheduler
+    if num_inference_steps:
+        overrides["num_inference_steps"] = num_inference_steps
+    return PolicyActor(path, device, overrides)
+
+
 def run_wave(envs, actor, seeds: list[int], latencies: list[float]) -> list[EpisodeResult]:
     """Roll out one episode per env (seeded), stepping all envs together."""
     actor.reset()
@@ -195,14 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.policy == "expert":
             actor = ExpertActor()
         else:
-            if not (Path(args.policy) / "config.json").exists():
-                raise ValueError(f"--policy {args.policy}: no config.json there (pass a pretrained_model directory or 'expert')")
-            overrides = {}
-            if args.noise_scheduler:
-                overrides["noise_scheduler_type"] = args.noise_scheduler
-            if args.num_inference_steps:
-                overrides["num_inference_steps"] = args.num_inference_steps
-            actor = PolicyActor(args.policy, args.device, overrides)
+            actor = load_policy_actor(args.policy, args.device, args.noise_scheduler, args.num_inference_steps)
         result = benchmark(actor, scenarios, args.episodes, args.seed, args.batch_envs, not args.no_progress,
                            args.max_episode_steps)
     except ValueError as err:

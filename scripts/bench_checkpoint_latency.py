@@ -1,0 +1,65 @@
+"""Decision latency of a trained checkpoint on real observations (processors included).
+
+    .venv/bin/python scripts/bench_checkpoint_latency.py --policy checkpoints/kdp_small --threads 1
+
+Median wall time of one ``select_action`` (+ pre/post-processors) on one observation, for DDPM-100
+and DDIM-10, on observations of an expert drive through each scenario. Random weights route the 8
+action tokens of a call to ~6.5 distinct experts; a trained router is what this measures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import gymnasium as gym
+import torch
+
+import kdp_lerobot  # noqa: F401
+from kdp_lerobot import spec
+from kdp_lerobot.evaluation.benchmark import PolicyActor
+from kdp_lerobot.expert import RuleExpert
+
+
+def observations(n_per_scenario: int) -> list[dict]:
+    out, expert = [], RuleExpert()
+    for sc in spec.SCENARIOS:
+        env = gym.make(f"kdp_lerobot/{sc}-v0")
+        obs, _ = env.reset(seed=123)
+        for i in range(n_per_scenario * 5):
+            obs, _, term, trunc, _ = env.step(expert.act(env))
+            if i % 5 == 0:
+                out.append(obs)
+            if term or trunc:
+                obs, _ = env.reset()
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--policy", required=True)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--repeats", type=int, default=30)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    obs = observations(args.repeats // 3 + 1)
+    rows = ["| sampler | ms per decision (median) | p90 |", "|---|---|---|"]
+    for sched, steps in (("DDPM", 100), ("DDIM", 10)):
+        actor = PolicyActor(args.policy, "cpu", {"noise_scheduler_type": sched, "num_inference_steps": steps})
+        times = []
+        for i in range(args.repeats + 3):
+            actor.reset()  # n_action_steps = 1: every call denoises
+            t0 = time.perf_counter()
+            actor.act([None], [obs[i % len(obs)]])
+            if i >= 3:  # warm-up
+                times.append(time.perf_counter() - t0)
+        times.sort()
+        rows.append(f"| {sched}-{steps} | {statistics.median(times) * 1e3:.1f} | {times[int(0.9 * len(times))] * 1e3:.1f} |")
+        print(rows[-1], flush=True)
+    print("\n".join(rows))
+    print(f"{args.threads} torch thread(s), {args.repeats} decisions each")
+
+
+if __name__ == "__main__":
+    main()
