@@ -72,6 +72,7 @@ def test_recorded_actions_replay_the_episode(small_dataset):
     for i in range(start, end):
         frame = ds[i]
         np.testing.assert_allclose(frame["observation.state"].numpy(), obs["agent_pos"], rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(frame["action"].numpy(), frame["executed_action"].numpy())  # no noise
         obs, *_ = env.step(frame["action"].numpy())
 
 
@@ -103,11 +104,11 @@ def test_interrupted_recording_keeps_completed_episodes(tmp_path, monkeypatch, e
     real_rollout = rec.rollout
     calls = {"n": 0}
 
-    def flaky_rollout(env, expert, seed, render=False):
+    def flaky_rollout(env, expert, seed, render=False, noise=0.0):
         calls["n"] += 1
         if calls["n"] == 3:
             raise error("stop here")
-        return real_rollout(env, expert, seed, render)
+        return real_rollout(env, expert, seed, render, noise)
 
     monkeypatch.setattr(rec, "rollout", flaky_rollout)
     root = tmp_path / "interrupted"
@@ -159,3 +160,27 @@ def test_shipped_sample_dataset_loads():
     assert ds[0]["action"].shape == (8, 2)
     assert set(ds.meta.tasks.index) == set(spec.TASKS.values())
     assert (root / "README.md").exists()
+
+
+def test_dart_noise_keeps_expert_labels_and_replays(tmp_path):
+    """With --noise the env executes action + noise; replaying executed_action reproduces the states."""
+    import gymnasium as gym
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "dart"
+    rec.record(root, scenarios=["Intersection"], episodes=1, seed=4, keep_failed=True, progress=False,
+               max_episode_steps=40, noise=0.1)
+    ds = LeRobotDataset("local/kdp_driving", root=root)
+    env = gym.make("kdp_lerobot/Intersection-v0")
+    obs, _ = env.reset(seed=4)
+    diffs = []
+    for i in range(ds.num_frames):
+        frame = ds[i]
+        np.testing.assert_allclose(frame["observation.state"].numpy(), obs["agent_pos"], rtol=0, atol=1e-6)
+        diffs.append((frame["executed_action"] - frame["action"]).abs().max().item())
+        obs, *_ = env.step(frame["executed_action"].numpy())
+    assert max(diffs) > 0.01
+    assert "Action noise (DART): 0.1" in (root / "README.md").read_text()
+    with pytest.raises(ValueError, match="noise"):
+        rec.record(tmp_path / "bad", episodes=1, noise=2.0, progress=False)

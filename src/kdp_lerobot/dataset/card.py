@@ -14,7 +14,7 @@ REWARD_DOC = (
 )
 
 
-def card_text(repo_id: str, summary, seed: int) -> str:
+def card_text(repo_id: str, summary, seed: int, noise: float = 0.0) -> str:
     tasks = "\n".join(f"| {i} | {sc} | {spec.TASKS[sc]} |" for i, sc in enumerate(spec.SCENARIOS))
     return f"""---
 license: apache-2.0
@@ -39,7 +39,8 @@ dataset format v3.0, 10 frames per second (one frame per decision).
 
 ## Episodes
 
-Episode i of every scenario was recorded with env seed {seed} + i.
+Episode i of every scenario was recorded with env seed {seed} + i. Action noise (DART): {noise:g}
+({"the env executed the expert's action plus correlated noise of this standard deviation, `executed_action`; `action` is the expert's command" if noise > 0 else "`action` is exactly what the env executed"}).
 
 {summary.table()}
 
@@ -59,6 +60,7 @@ fixed index above.
 
 | key | dtype | meaning |
 |---|---|---|
+| `executed_action` | float32 (2) | what the env executed: `action` plus the recording noise (equal to `action` without noise) |
 | `next.reward` | float32 | reward after the action: {REWARD_DOC} |
 | `next.done` | bool | the episode ended after this action (success, crash, off road or time limit) |
 | `next.success` | bool | the ego reached its route's goal after this action |
@@ -77,7 +79,7 @@ raw = datasets.load_dataset("parquet", data_dir="<this folder>/data", split="tra
 """
 
 
-def write_card(root: str | Path, repo_id: str, summary, seed: int) -> Path:
+def write_card(root: str | Path, repo_id: str, summary, seed: int, noise: float = 0.0) -> Path:
     path = Path(root) / "README.md"
-    path.write_text(card_text(repo_id, summary, seed))
+    path.write_text(card_text(repo_id, summary, seed, noise))
     return path

@@ -34,6 +34,7 @@ def dataset_features(with_images: bool = False, image_shape=(240, 240, 3)) -> di
         "observation.state": {"dtype": "float32", "shape": (spec.STATE_DIM,), "names": spec.STATE_NAMES},
         "observation.environment_state": {"dtype": "float32", "shape": (spec.LIDAR_RAYS,), "names": spec.LIDAR_NAMES},
         "action": {"dtype": "float32", "shape": (2,), "names": spec.ACTION_NAMES},
+        "executed_action": {"dtype": "float32", "shape": (2,), "names": spec.ACTION_NAMES},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.done": {"dtype": "bool", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
@@ -53,25 +54,40 @@ class Episode:
     termination: str
 
 
-def rollout(env, expert, seed: int, render: bool = False) -> Episode:
-    """One expert episode as a list of LeRobot frames (obs before the action, reward after it)."""
+def rollout(env, expert, seed: int, render: bool = False, noise: float = 0.0) -> Episode:
+    """One expert episode as a list of LeRobot frames (obs before the action, reward after it).
+
+    ``action`` is the expert's command. With ``noise > 0`` the env executes it plus temporally
+    correlated Gaussian noise of that standard deviation (``executed_action``), so the episode
+    visits states slightly off the expert's path and the labels show how the expert recovers
+    (DART, Laskey et al. 2017): behaviour cloning needs that, or the policy's small errors
+    compound into states it has never seen. With ``noise = 0`` both columns are equal.
+    """
     obs, info = env.reset(seed=seed)
     scenario = env.unwrapped.scenario
     k = spec.SCENARIOS.index(scenario)
+    rng = np.random.default_rng([seed, 7])  # the noise is seeded with the episode
+    drift = np.zeros(2)
     frames: list[dict] = []
     done = False
     while not done:
         action = expert.act(env)
+        executed = action
+        if noise > 0.0:
+            # AR(1) with stationary std = noise and a correlation time of ~1 s
+            drift = 0.9 * drift + noise * np.sqrt(1 - 0.81) * rng.standard_normal(2)
+            executed = np.clip(action + drift, -1.0, 1.0).astype(np.float32)
         frame = {
             "observation.state": obs["agent_pos"].astype(np.float32),
             "observation.environment_state": obs["environment_state"].astype(np.float32),
             "action": action.astype(np.float32),
+            "executed_action": np.asarray(executed, dtype=np.float32),
             "scenario_index": np.array([k], dtype=np.int64),
             "task": spec.TASKS[scenario],
         }
         if render:
             frame[IMAGE_KEY] = env.render()
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(executed)
         done = terminated or truncated
         frame["next.reward"] = np.array([reward], dtype=np.float32)
         frame["next.done"] = np.array([done], dtype=bool)
@@ -121,6 +137,7 @@ def record(
     video: bool = False,
     progress: bool = True,
     max_episode_steps: int | None = None,
+    noise: float = 0.0,
 ) -> Summary:
     """Record ``episodes`` expert episodes per scenario into a new dataset at ``root``.
 
@@ -136,6 +153,8 @@ def record(
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if not 0.0 <= noise <= 0.5:
+        raise ValueError(f"noise must be in [0, 0.5], got {noise}")
     scenarios = scenarios or list(spec.SCENARIOS)
     root = Path(root)
     if root.exists():
@@ -171,7 +190,7 @@ def record(
     try:
         for sc in scenarios:
             for i in range(episodes):
-                ep = rollout(envs[sc], expert, seed + i, render=video)
+                ep = rollout(envs[sc], expert, seed + i, render=video, noise=noise)
                 summary.attempted[sc] += 1
                 summary.succeeded[sc] += int(ep.success)
                 if not ep.success:
@@ -195,7 +214,7 @@ def record(
         for env in envs.values():
             env.close()
         if sum(summary.kept.values()) > 0:
-            write_card(root, repo_id, summary, seed=seed)
+            write_card(root, repo_id, summary, seed=seed, noise=noise)
     return summary
 
 
@@ -210,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--keep-failed", action="store_true", help="also keep episodes the expert failed")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset root")
     p.add_argument("--video", action="store_true", help=f"also record rendered frames as {IMAGE_KEY}")
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="std of the correlated noise added to the executed action (DART); labels stay the expert's")
     p.add_argument("--push-to-hub", action="store_true", help="upload to the Hugging Face Hub when done")
     p.add_argument("--private", action="store_true", help="with --push-to-hub: create a private repo")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -218,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scenarios = parse_scenarios(args.scenarios)
         summary = record(args.root, args.repo_id, scenarios, args.episodes, args.seed, args.keep_failed,
-                         args.overwrite, args.video, progress=not args.no_progress)
+                         args.overwrite, args.video, progress=not args.no_progress, noise=args.noise)
     except (ValueError, FileExistsError) as err:
         print(f"kdp-record: error: {err}", file=sys.stderr)
         return 2
