@@ -26,8 +26,9 @@ def main(dirs: list[str]) -> None:
     for r in results:
         lat = ", ".join(f"{sc} {m['decision_latency_ms_median']:.1f} ms" for sc, m in r["summary"].items())
         b = next(iter(r["summary"].values()))["batch_envs"]
+        threads = f", {r['torch_threads']} torch thread(s)" if r.get("torch_threads") else ""
         print(f"- {r.get('label', r['policy'])}: seeds {r['seeds']}, median decision call {lat} "
-              f"(batch of {b} envs, {r.get('torch_threads')} torch thread(s)), wall {r['wall_time_s']:.0f} s")
+              f"(batch of {b} envs{threads}), wall {r['wall_time_s']:.0f} s")
 
 
 if __name__ == "__main__":
