@@ -35,7 +35,7 @@ class ExpertActor:
 
         self.expert = RuleExpert()
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         pass
 
     def act(self, envs, obs_list) -> np.ndarray:
@@ -70,8 +70,11 @@ class PolicyActor:
         self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=path)
         self.device = device
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """Clear the policy's queues; with ``seed``, also seed the sampler's noise (reproducible runs)."""
         self.policy.reset()
+        if seed is not None:
+            self.torch.manual_seed(seed)
 
     def act(self, envs, obs_list) -> np.ndarray:
         torch = self.torch
@@ -99,7 +102,7 @@ def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | Non
 
 def run_wave(envs, actor, seeds: list[int], latencies: list[float]) -> list[EpisodeResult]:
     """Roll out one episode per env (seeded), stepping all envs together."""
-    actor.reset()
+    actor.reset(seed=seeds[0])
     obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
     n = len(envs)
     done = [False] * n
