@@ -28,9 +28,9 @@ from collections.abc import Callable
 import torch
 from tqdm import tqdm
 
-from lerobot.configs.types import FeatureType, PolicyFeature
 
 from kdp_lerobot.policy import PRESETS, KDPConfig
+from kdp_lerobot.policy.configuration_kdp import driving_features
 from kdp_lerobot.policy.fast_inference import MoEWeights, moe_inference
 from kdp_lerobot.policy.modeling_kdp import KDPPolicy, parameter_counts
 from kdp_lerobot.policy.moe import SparseMoE
@@ -40,13 +40,7 @@ PAPER_TP = {"small": 3.39, "medium": 26.26, "large": 39.01, "giant": 155.90}
 
 
 def features() -> dict:
-    return {
-        "input_features": {
-            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
-            "observation.environment_state": PolicyFeature(FeatureType.ENV, (ENV_DIM,)),
-        },
-        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
-    }
+    return driving_features()
 
 
 def observation(b: int) -> dict:

@@ -13,10 +13,9 @@ import statistics
 import time
 
 import torch
-from lerobot.configs import FeatureType, PolicyFeature
 
 from kdp_lerobot import spec
-from kdp_lerobot.policy.configuration_kdp import PRESETS, KDPConfig
+from kdp_lerobot.policy.configuration_kdp import PRESETS, KDPConfig, driving_features
 from kdp_lerobot.policy.modeling_kdp import KDPPolicy, parameter_counts
 
 
@@ -39,9 +38,7 @@ def main() -> None:
     p.add_argument("--presets", default=",".join(PRESETS))
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    feats = {"input_features": {"observation.state": PolicyFeature(FeatureType.STATE, (spec.STATE_DIM,)),
-                                "observation.environment_state": PolicyFeature(FeatureType.ENV, (spec.LIDAR_RAYS,))},
-             "output_features": {"action": PolicyFeature(FeatureType.ACTION, (2,))}}
+    feats = driving_features()
     rows = ["| preset | (n_emb, n_head, n_layer) | TP (M) | AP (M) | DDPM-100 ms | DDIM-10 ms |", "|---|---|---|---|---|---|"]
     for name in args.presets.split(","):
         cfg = KDPConfig(device="cpu", preset=name, **feats)

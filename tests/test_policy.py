@@ -19,6 +19,7 @@ from kdp_lerobot.policy.denoiser import KDPDenoiser
 from kdp_lerobot.policy.fast_inference import FastDenoiser, MoEWeights, moe_inference
 from kdp_lerobot.policy.modeling_kdp import KDPPolicy, make_noise_scheduler, parameter_counts, routing_terms
 from kdp_lerobot.policy.moe import RouterOutput, SparseMoE, balance_loss, mutual_information
+from kdp_lerobot.policy.configuration_kdp import driving_features
 from kdp_lerobot.policy.processor_kdp import make_kdp_pre_post_processors
 from kdp_lerobot.policy.sampling import sample_loop, schedule_coefficients, scheduler_step
 
@@ -28,13 +29,7 @@ ACTION_MAX = torch.tensor([0.5, 1.0])
 
 
 def features() -> dict:
-    return {
-        "input_features": {
-            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
-            "observation.environment_state": PolicyFeature(FeatureType.ENV, (ENV_DIM,)),
-        },
-        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
-    }
+    return driving_features()
 
 
 def make_config(**kwargs) -> KDPConfig:

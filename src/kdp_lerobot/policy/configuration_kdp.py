@@ -308,3 +308,19 @@ class KDPConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+
+def driving_features() -> dict:
+    """``input_features``/``output_features`` of the kdp_lerobot driving envs, for building a
+    config without a dataset: ``KDPConfig(**driving_features())``."""
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from kdp_lerobot import spec
+
+    return {
+        "input_features": {
+            "observation.state": PolicyFeature(FeatureType.STATE, (spec.STATE_DIM,)),
+            "observation.environment_state": PolicyFeature(FeatureType.ENV, (spec.LIDAR_RAYS,)),
+        },
+        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (len(spec.ACTION_NAMES),))},
+    }
