@@ -12,14 +12,10 @@ import json
 import platform
 import time
 
-import gymnasium as gym
-from tqdm import tqdm
-
-import kdp_lerobot  # noqa: F401
 from kdp_lerobot import spec
-from kdp_lerobot.evaluation import markdown_table, run_episode, summarize
+from kdp_lerobot.evaluation import markdown_table
+from kdp_lerobot.evaluation.benchmark import ExpertActor, benchmark
 from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
-from kdp_lerobot.expert import RuleExpert
 
 
 def main() -> None:
@@ -29,25 +25,18 @@ def main() -> None:
     p.add_argument("--scenarios", default=",".join(spec.SCENARIOS))
     p.add_argument("--out", default=None)
     args = p.parse_args()
-    expert = RuleExpert()
-    results, t0 = [], time.perf_counter()
-    scenarios = args.scenarios.split(",")
-    with tqdm(total=args.episodes * len(scenarios), desc="expert") as bar:
-        for sc in scenarios:
-            env = gym.make(f"kdp_lerobot/{sc}-v0")
-            for i in range(args.episodes):
-                results.append(run_episode(env, lambda e, o: expert.act(e), args.seed + i))
-                bar.update(1)
-    summary = summarize(results)
+    t0 = time.perf_counter()
+    result = benchmark(ExpertActor(), args.scenarios.split(","), args.episodes, args.seed)
+    summary = result["summary"]
     print(markdown_table(summary))
-    fails = [(r.scenario, r.seed, "crash" if r.crashed else "off road" if r.out_of_road else "time limit")
-             for r in results if not r.success]
+    fails = [(r["scenario"], r["seed"], "crash" if r["crashed"] else "off road" if r["out_of_road"] else "time limit")
+             for r in result["episodes"] if not r["success"]]
     print("failures:", fails)
     print(f"seeds {args.seed}..{args.seed + args.episodes - 1} per scenario, {time.perf_counter() - t0:.0f} s "
           f"on {platform.processor() or platform.machine()}")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"summary": summary, "failures": fails, "episodes": [r.to_dict() for r in results]}, f, indent=1)
+            json.dump({"summary": summary, "failures": fails, "episodes": result["episodes"]}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """Closed-loop evaluation: the paper's six metrics."""
 
-from kdp_lerobot.evaluation.metrics import EpisodeResult, markdown_table, run_episode, summarize
+from kdp_lerobot.evaluation.metrics import EpisodeResult, markdown_table, summarize
 
-__all__ = ["EpisodeResult", "markdown_table", "run_episode", "summarize"]
+__all__ = ["EpisodeResult", "markdown_table", "summarize"]

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -35,25 +34,6 @@ class EpisodeResult:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def run_episode(env, act: Callable, seed: int) -> EpisodeResult:
-    """Roll out ``act(env, obs) -> action`` for one episode."""
-    obs, info = env.reset(seed=seed)
-    speeds, accs, total, steps = [], [], 0.0, 0
-    while True:
-        obs, reward, terminated, truncated, info = env.step(act(env, obs))
-        total += reward
-        steps += 1
-        speeds.append(info["speed"])
-        accs.append(info["acceleration"])
-        if terminated or truncated:
-            break
-    return EpisodeResult(
-        scenario=env.unwrapped.scenario, seed=seed, success=bool(info["is_success"]), crashed=bool(info["crashed"]),
-        out_of_road=bool(info["out_of_road"]) and not info["crashed"], time_limit=bool(truncated and not terminated),
-        reward=float(total), steps=steps, mean_speed=float(np.mean(speeds)), acc_variance=float(np.var(accs)),
-    )
 
 
 def summarize(results: list[EpisodeResult]) -> dict[str, dict[str, float]]:
