@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
+from . import native
 from .denoiser import KDPDenoiser
 from .moe import SparseMoE
 
@@ -46,10 +47,25 @@ SPARSE_MAX_EXPERTS = 4
 #: From this many tokens per call on (large batched decisions), tokens are gathered per expert
 #: instead, as in training (:meth:`SparseMoE._dispatch`).
 GATHER_MIN_TOKENS = 64
+#: Up to this many action tokens per call (B * horizon) a denoiser call runs in the C kernel
+#: (:mod:`~kdp_lerobot.policy.native`) when it is available; above, MKL's matmuls win.
+NATIVE_MAX_TOKENS = 128
 
 
 def _t(w: Tensor) -> Tensor:
     return w.detach().t().contiguous()
+
+
+def _eval_mode_call(net: torch.nn.Module, fn, *args):
+    """fn(*args) with ``net`` in eval mode (the memory encoder has dropout). Toggling a module tree's
+    mode costs ~1 ms of Python, so it is done only when the net is in training mode."""
+    if not net.training:
+        return fn(*args)
+    net.eval()
+    try:
+        return fn(*args)
+    finally:
+        net.train(True)
 
 
 @dataclass
@@ -61,6 +77,7 @@ class MoEWeights:
     b1_cat: Tensor  # [N*h]
     w2_cat: Tensor  # [N*h, d]
     b2_all: Tensor  # [N, d]
+    stacked: tuple[Tensor, Tensor, Tensor, Tensor]  # contiguous w1 [N,d,h], b1 [N,h], w2 [N,h,d], b2 [N,d]
 
     @classmethod
     def from_module(cls, moe: SparseMoE) -> MoEWeights:
@@ -74,6 +91,7 @@ class MoEWeights:
             b1_cat=b1.reshape(n * h).contiguous(),
             w2_cat=w2.reshape(n * h, d).contiguous(),
             b2_all=b2.contiguous(),
+            stacked=(w1.contiguous(), b1.contiguous(), w2.contiguous(), b2.contiguous()),
         )
 
 
@@ -139,6 +157,7 @@ class _LayerWeights:
     ca_kv_t: Tensor  # [d, 2d]
     ca_kv_b: Tensor
     ca_out_w: Tensor  # [d, d] (out, in): folded into the values
+    ca_out_t: Tensor  # [d, d] (in, out): the same, for the C kernel's fold
     ca_out_b: Tensor
     ln3: tuple[Tensor, Tensor]
     moe: MoEWeights | None
@@ -157,6 +176,8 @@ class FastWeights:
         self.head_t, self.head_b = _t(net.head.weight), d(net.head.bias)
         #: schedule timesteps -> per-layer time-token tables (see FastDenoiser._time_tables)
         self.time_tables: dict[tuple[int, ...], list] = {}
+        #: schedule timesteps -> the same tables as C pointer arrays (native kernel)
+        self.native_time_tables: dict[tuple[int, ...], native.TimeTables] = {}
         self.layers: list[_LayerWeights] = []
         for layer in net.layers:
             sa, ca, ffn = layer.self_attn, layer.cross_attn, layer.ffn
@@ -174,6 +195,7 @@ class FastWeights:
                     ca_kv_t=_t(ca.kv.weight),
                     ca_kv_b=d(ca.kv.bias),
                     ca_out_w=d(ca.out.weight),
+                    ca_out_t=_t(ca.out.weight),
                     ca_out_b=d(ca.out.bias),
                     ln3=(d(layer.ln3.weight), d(layer.ln3.bias)),
                     moe=MoEWeights.from_module(ffn) if is_moe else None,
@@ -205,6 +227,8 @@ class DecisionContext:
     #: Only while capturing routing: per layer [B*H, N] sums of top-k weights / selections.
     routing_weight_sums: list[Tensor] | None = None
     routing_selection_sums: list[Tensor] | None = None
+    #: The C kernel's call state when the native path runs this decision.
+    native: native.NativeStep | None = None
 
 
 class FastDenoiser:
@@ -218,6 +242,8 @@ class FastDenoiser:
         self.n_memory = net.n_memory
         self.causal = cfg.causal_attn
         self.moe_strategy = "auto"
+        #: Run calls in the C kernel when it is available (and the call is small, see NATIVE_MAX_TOKENS).
+        self.use_native = True
         self._weights: FastWeights | None = None
         self._weights_key: tuple | None = None
         self._params = list(net.parameters())  # the denoiser's parameter set is fixed
@@ -252,12 +278,7 @@ class FastDenoiser:
         """
         if timesteps not in w.time_tables:
             net = self.net
-            was_training = net.training
-            net.eval()  # the memory encoder contains dropout
-            try:
-                time_tok = net.encode_time(torch.tensor(timesteps, device=w.in_b.device))  # [S, d]
-            finally:
-                net.train(was_training)
+            time_tok = _eval_mode_call(net, net.encode_time, torch.tensor(timesteps, device=w.in_b.device))  # [S, d]
             tables = []
             for lw in w.layers:
                 keys, key_bias, values = self._fold(lw, time_tok)
@@ -276,14 +297,29 @@ class FastDenoiser:
         """obs [B, n_obs, obs_dim] (normalized); timesteps of the schedule in the order of use."""
         net, w = self.net, self.weights()
         b, nh, d = obs.shape[0], self.n_head, self.d
-        was_training = net.training
-        net.eval()
-        try:
-            obs_tok = net.encode_obs(obs).reshape(-1, d)  # [B*n_obs, d]
-        finally:
-            net.train(was_training)
+        obs_tok = _eval_mode_call(net, net.encode_obs, obs).reshape(-1, d)  # [B*n_obs, d]
+        timesteps = tuple(timesteps)
+        time_tables = self._time_tables(w, timesteps)
+        run_native = (
+            self.use_native
+            and self.moe_strategy == "auto"
+            and b * self.horizon <= NATIVE_MAX_TOKENS
+            and native.supports(obs)
+            and native.available()
+        )
+        if run_native:
+            dims = self._native_dims(w, b)
+            mn = self.n_memory * nh
+            folded = [(obs.new_empty(b, d, mn), obs.new_empty(b, 1, mn), obs.new_empty(b, mn, d)) for _ in w.layers]
+            tables = []
+            for lw, bufs in zip(w.layers, folded, strict=True):
+                tables += [lw.ca_kv_t, lw.ca_kv_b, lw.ca_q_w, lw.ca_q_b, lw.ca_out_t, lw.ca_out_b, *bufs]
+            native.fold_memory(dims, tables, obs_tok.contiguous())
         layers = []
-        for lw, (t_keys, t_bias, t_values) in zip(w.layers, self._time_tables(w, tuple(timesteps)), strict=True):
+        for li, (lw, (t_keys, t_bias, t_values)) in enumerate(zip(w.layers, time_tables, strict=True)):
+            if run_native:  # the C kernel reads the time token's columns from the tables directly
+                layers.append(_LayerContext(*folded[li], t_keys, t_bias, t_values))
+                continue
             o_keys, o_bias, o_values = self._fold(lw, obs_tok)
             # Buffers in column layout m*nh + h: the time token's nh columns come first and are
             # overwritten at every step; the observation columns stay.
@@ -299,12 +335,39 @@ class FastDenoiser:
             n = net.config.n_experts
             ctx.routing_weight_sums = [obs.new_zeros(b * self.horizon, n) for _ in layers]
             ctx.routing_selection_sums = [obs.new_zeros(b * self.horizon, n) for _ in layers]
+        if run_native:
+            ctx.native = self._native_step(w, ctx, timesteps, dims)
         return ctx
+
+    def _native_dims(self, w: FastWeights, batch_size: int) -> list[int]:
+        """The C kernel's dims vector (enum D_* in kernels/kdp_step.c)."""
+        cfg = self.net.config
+        is_moe = w.layers[0].moe is not None
+        hidden = cfg.expert_hidden_dim if is_moe else w.layers[0].ffn[0].shape[1]
+        return [batch_size, self.horizon, w.in_t.shape[0], self.d, self.n_head, self.n_memory,
+                len(w.layers), cfg.n_experts if is_moe else 1, cfg.top_k if is_moe else 1, hidden,
+                int(self.causal), native.ACTIVATION_CODES[cfg.ffn_activation], int(is_moe)]
+
+    def _native_step(self, w: FastWeights, ctx: DecisionContext, timesteps: tuple[int, ...],
+                     dims: list[int]) -> native.NativeStep:
+        if timesteps not in w.native_time_tables:
+            w.native_time_tables[timesteps] = native.TimeTables(
+                [[t[i] for lt in w.time_tables[timesteps] for t in lt] for i in range(len(timesteps))]
+            )
+        ptrs: list[Tensor | None] = [w.in_t, ctx.x_bias, *w.ln_f, w.head_t, w.head_b]
+        for lw, lc in zip(w.layers, ctx.layers, strict=True):
+            ffn = (lw.moe.router_t, *lw.moe.stacked) if lw.moe is not None else (None, *lw.ffn)
+            ptrs += [*lw.ln1, lw.qkv_t, lw.qkv_b, lw.sa_out_t, lw.sa_out_b, *lw.ln2,
+                     lc.keys, lc.key_bias, lc.values, *lw.ln3, *ffn]
+        return native.NativeStep(dims, ptrs, w.native_time_tables[timesteps],
+                                 ctx.routing_weight_sums, ctx.routing_selection_sums)
 
     # ---------------------------------------------------------------------------------------------
     @torch.inference_mode()
     def step(self, ctx: DecisionContext, sample: Tensor, i: int) -> Tensor:
         """One denoiser call at the schedule's i-th timestep: sample [B, H, A] -> prediction [B, H, A]."""
+        if ctx.native is not None and self.use_native and self.moe_strategy == "auto":
+            return ctx.native(sample, i)
         w = self._weights  # prepare() made it current
         b, h, d, nh, dh = ctx.batch_size, self.horizon, self.d, self.n_head, self.head_dim
         bh = b * h

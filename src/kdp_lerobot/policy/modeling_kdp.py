@@ -135,7 +135,10 @@ class KDPModel(nn.Module):
             )
         with torch.inference_mode():
             ctx = self.fast.prepare(obs, coef.timesteps, capture=recorder is not None)
-            out = sample_loop(lambda x, i: self.fast.step(ctx, x, i), coef, noise, generator)
+            if ctx.native is not None:  # the whole loop in one C call
+                out = ctx.native.sample(coef, noise, generator)
+            else:
+                out = sample_loop(lambda x, i: self.fast.step(ctx, x, i), coef, noise, generator)
         if recorder is not None:
             recorder.add(
                 ctx.routing_weight_sums, ctx.routing_selection_sums, b, self.config.horizon * coef.num_steps

@@ -1,0 +1,210 @@
+"""The denoiser call as one C function (``kernels/kdp_step.c``), built on first use with the system C compiler.
+
+A denoising loop calls the denoiser ~100 times per decision on 8 action tokens; in eager PyTorch
+each of its ~90 tiny ops per call costs its dispatch overhead, not its arithmetic. The C kernel runs
+the whole call without any, and runs only the experts each token chose. It computes the same
+function as :meth:`FastDenoiser.step <kdp_lerobot.policy.fast_inference.FastDenoiser.step>` (tests
+check it), from the same cached tensors.
+
+Building: ``cc -O3 -march=native`` (about a second), cached under ``$KDP_LEROBOT_CACHE`` or
+``~/.cache/kdp_lerobot``, keyed by the source, the compiler and the CPU's feature flags. Where no
+compiler works, or with ``KDP_NATIVE=0``, the PyTorch path runs instead (one warning says why).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from functools import cache
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .sampling import StepCoefficients
+
+logger = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("kernels") / "kdp_step.c"
+FLAGS = ("-O3", "-march=native", "-ffp-contract=fast", "-std=c11", "-shared", "-fPIC")
+ACTIVATION_CODES = {"silu": 0, "gelu": 1, "relu": 2}
+#: Pointer-table layout, mirrored from the C enums.
+N_GLOBAL, N_PER_LAYER, N_TIME = 6, 18, 3
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("KDP_LEROBOT_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "kdp_lerobot"
+    )
+    return Path(root)
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+
+
+def build(force: bool = False) -> Path:
+    """Compile the kernel (or find it in the cache) and return the shared library's path."""
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler found (set CC, or install gcc/clang)")
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, version.encode(), " ".join(FLAGS).encode(),
+                                     _cpu_flags().encode(), platform.machine().encode()])).hexdigest()[:16]
+    lib = _cache_dir() / f"kdp_step-{key}.so"
+    if lib.exists() and not force:
+        return lib
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    # Build to a temporary name and rename: concurrent processes never load a half-written file.
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
+    os.close(fd)
+    try:
+        res = subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True, check=False)
+        if res.returncode != 0:
+            raise RuntimeError(f"{cc} failed to build {SOURCE.name}:\n{res.stderr.strip()}")
+        os.replace(tmp, lib)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return lib
+
+
+@cache
+def library() -> ctypes.CDLL | None:
+    """The loaded kernel, or None (PyTorch path) when disabled or unavailable."""
+    if os.environ.get("KDP_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    try:
+        lib = ctypes.CDLL(str(build()))
+    except (OSError, RuntimeError) as exc:
+        logger.warning("KDP native denoiser kernel unavailable, using the PyTorch path (slower): %s", exc)
+        return None
+    ptr = ctypes.c_void_p
+    lib.kdp_workspace_floats.argtypes = [ptr]
+    lib.kdp_workspace_floats.restype = ctypes.c_int64
+    lib.kdp_step.argtypes = [ptr] * 8
+    lib.kdp_step.restype = ctypes.c_int
+    lib.kdp_sample.argtypes = [ptr, ptr, ptr, ctypes.c_int64, ptr, ptr, ptr, ptr, ptr, ptr]
+    lib.kdp_sample.restype = ctypes.c_int
+    lib.kdp_prepare.argtypes = [ptr] * 4
+    lib.kdp_prepare.restype = ctypes.c_int
+    return lib
+
+
+def available() -> bool:
+    return library() is not None
+
+
+def supports(t: Tensor) -> bool:
+    return t.device.type == "cpu" and t.dtype == torch.float32
+
+
+def pointer_table(tensors: list[Tensor | None]) -> ctypes.Array:
+    """A C array of the tensors' data pointers (NULL for None); every tensor must be contiguous float32."""
+    for t in tensors:
+        if t is not None and not (t.is_contiguous() and t.dtype == torch.float32):
+            raise ValueError(f"native kernel needs contiguous float32 tensors, got {t.dtype} {tuple(t.shape)}")
+    return (ctypes.c_void_p * len(tensors))(*[None if t is None else t.data_ptr() for t in tensors])
+
+
+def fold_memory(dims: list[int], tables: list[Tensor], tokens: Tensor) -> None:
+    """Fill each layer's folded cross-attention buffers from the observation tokens [B*n_obs, d]
+    (``kdp_prepare``; ``tables``: per layer the 9 tensors of enum F_* in kdp_step.c)."""
+    lib = library()
+    assert lib is not None
+    dims_c = (ctypes.c_int64 * len(dims))(*dims)
+    scratch = torch.empty(3 * dims[3], dtype=torch.float32)
+    ptrs = pointer_table(tables)
+    lib.kdp_prepare(ctypes.addressof(dims_c), ctypes.addressof(ptrs), tokens.data_ptr(), scratch.data_ptr())
+
+
+class NativeStep:
+    """One decision's call state for the C kernel: dims, pointer tables, workspace and output buffers.
+
+    ``tensors`` keeps every tensor whose address is in a table alive for as long as this object is.
+    """
+
+    def __init__(self, dims: list[int], weight_ptrs: list[Tensor | None], time_tables: TimeTables,
+                 wsum: list[Tensor] | None = None, ssum: list[Tensor] | None = None):
+        lib = library()
+        assert lib is not None
+        self.lib = lib
+        self.dims = (ctypes.c_int64 * len(dims))(*dims)
+        self.out_shape = (dims[0], dims[1], dims[2])  # B, H, A
+        self.tensors = [t for t in weight_ptrs if t is not None] + [*(wsum or []), *(ssum or [])]
+        self.weights = pointer_table(weight_ptrs)
+        self.time_tables = time_tables
+        self.work = torch.empty(int(lib.kdp_workspace_floats(self.dims)), dtype=torch.float32)
+        self.wsum = pointer_table(wsum) if wsum is not None else None
+        self.ssum = pointer_table(ssum) if ssum is not None else None
+        self._head = (ctypes.addressof(self.dims), ctypes.addressof(self.weights))
+        self._work = self.work.data_ptr()
+        self._capture = (None if self.wsum is None else ctypes.addressof(self.wsum),
+                         None if self.ssum is None else ctypes.addressof(self.ssum))
+
+    def __call__(self, sample: Tensor, i: int) -> Tensor:
+        """Denoiser output [B, H, A] at the schedule's i-th step for ``sample`` [B, H, A]."""
+        if not sample.is_contiguous():
+            sample = sample.contiguous()
+        out = torch.empty(self.out_shape, dtype=torch.float32)
+        self.lib.kdp_step(*self._head, self.time_tables.addresses[i], sample.data_ptr(), out.data_ptr(),
+                          self._work, *self._capture)
+        return out
+
+    def sample(self, coef: StepCoefficients, noise: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """The whole reverse process from ``noise`` [B, H, A] in one C call (same result as
+        :func:`~kdp_lerobot.policy.sampling.sample_loop` over :meth:`__call__`).
+
+        The scheduler's noise draws are made here first, with the same generator in the same order
+        as the step-by-step loop makes them (the denoiser itself draws nothing).
+        """
+        sample = noise.to(dtype=torch.float32, copy=True).contiguous()
+        draws = [
+            torch.randn(sample.shape, generator=generator, dtype=sample.dtype) if draw else None
+            for draw in coef.draws_noise
+        ]
+        noise_ptrs = pointer_table(draws)
+        self.lib.kdp_sample(*self._head, ctypes.addressof(self.time_tables.steps), coef.num_steps,
+                            _coefficient_table(coef).data_ptr(), ctypes.addressof(noise_ptrs),
+                            sample.data_ptr(), self._work, *self._capture)
+        return sample
+
+
+@cache
+def _coefficient_table(coef: StepCoefficients) -> Tensor:
+    """coef as the C kernel's [n_steps, 8] float table (enum C_* in kdp_step.c)."""
+    clip = -1.0 if coef.clip_range is None else coef.clip_range
+    pred_sample = float(coef.prediction_type != "epsilon")
+    rows = [
+        [coef.sqrt_one_minus_abar[i], coef.sqrt_abar[i], coef.c_x0[i], coef.c_x[i], coef.c_eps[i], coef.sigma[i],
+         clip, pred_sample]
+        for i in range(coef.num_steps)
+    ]
+    return torch.tensor(rows, dtype=torch.float32)
+
+
+class TimeTables:
+    """Per step of a schedule, a C array of the per-layer time-token tensors' pointers (built once)."""
+
+    def __init__(self, per_step: list[list[Tensor]]):
+        self.tensors = [t for step in per_step for t in step]
+        self.tables = [pointer_table(step) for step in per_step]
+        self.addresses = [ctypes.addressof(t) for t in self.tables]
+        self.steps = (ctypes.c_void_p * len(self.addresses))(*self.addresses)

@@ -1,0 +1,158 @@
+"""The C denoiser kernel (kdp_lerobot.policy.native) against the PyTorch inference path.
+
+Both compute the eval-mode function of KDPDenoiser; the PyTorch path is itself checked against the
+training path in test_policy.py. Here: every layer variant (MoE / dense, activations, causal or
+not, head counts), batches, whole sampling loops with the same random draws, routing capture, and
+the fallback when no compiler works.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+import torch
+
+from kdp_lerobot.policy import KDPConfig
+from kdp_lerobot.policy import native
+from kdp_lerobot.policy.configuration_kdp import driving_features
+from kdp_lerobot.policy.modeling_kdp import KDPPolicy
+
+pytestmark = pytest.mark.skipif(not native.available(), reason="native kernel unavailable (no C compiler)")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def make_policy(seed: int = 0, **kwargs) -> KDPPolicy:
+    torch.manual_seed(seed)
+    kwargs.setdefault("preset", "custom")
+    kwargs.setdefault("n_emb", 64)
+    kwargs.setdefault("n_head", 2)
+    kwargs.setdefault("n_layer", 2)
+    cfg = KDPConfig(device="cpu", **driving_features(), **kwargs)
+    policy = KDPPolicy(cfg).eval()
+    with torch.no_grad():  # non-trivial weights everywhere (biases and LayerNorm affine included)
+        for p in policy.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    return policy
+
+
+def both_paths(policy: KDPPolicy, fn):
+    fast = policy.model.fast
+    try:
+        fast.use_native = True
+        a = fn()
+        fast.use_native = False
+        b = fn()
+    finally:
+        fast.use_native = True
+    return a, b
+
+
+VARIANTS = [
+    {},
+    {"use_moe": False},
+    {"ffn_activation": "gelu"},
+    {"ffn_activation": "relu", "use_moe": False},
+    {"causal_attn": False},
+    {"n_head": 4, "n_experts": 4, "top_k": 1},
+    {"n_emb": 48, "n_head": 3, "expert_hidden_dim": 72},  # widths that are not multiples of the blocks
+    {"n_obs_steps": 3, "horizon": 12},
+]
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: ",".join(f"{k}={x}" for k, x in v.items()) or "default")
+@pytest.mark.parametrize("batch", [1, 3])
+def test_kernel_step_matches_torch_path(variant, batch):
+    policy = make_policy(**variant)
+    cfg, fast = policy.config, policy.model.fast
+    obs = torch.randn(batch, cfg.n_obs_steps, cfg.observation_dim)
+    timesteps = (99, 57, 3, 0)
+    x = torch.randn(batch, cfg.horizon, 2)
+    with torch.inference_mode():
+        native_ctx, torch_ctx = both_paths(policy, lambda: fast.prepare(obs, timesteps, capture=True))
+        assert native_ctx.native is not None and torch_ctx.native is None
+        for i in range(len(timesteps)):
+            torch.testing.assert_close(fast.step(native_ctx, x, i), fast.step(torch_ctx, x, i), atol=1e-5, rtol=1e-4)
+    if cfg.use_moe:  # routing capture: the same per-token sums of top-k weights and selections
+        for a, b in zip(native_ctx.routing_weight_sums, torch_ctx.routing_weight_sums, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+        for a, b in zip(native_ctx.routing_selection_sums, torch_ctx.routing_selection_sums, strict=True):
+            torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize(
+    ("scheduler", "steps", "prediction_type"), [("DDPM", None, "epsilon"), ("DDIM", 10, "epsilon"), ("DDPM", 20, "sample")]
+)
+def test_kernel_sampling_matches_reference(scheduler, steps, prediction_type):
+    """The whole loop in one C call: same result as diffusers' loop, with the same random draws."""
+    policy = make_policy(noise_scheduler_type=scheduler, num_inference_steps=steps, prediction_type=prediction_type)
+    obs = torch.randn(2, 2, policy.config.observation_dim)
+    noise = torch.randn(2, 8, 2)
+    fast = policy.model.sample_actions(obs, noise=noise, generator=torch.Generator().manual_seed(5))
+    ref = policy.model.sample_actions_reference(obs, noise, generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(fast, ref, atol=1e-4, rtol=1e-4)
+    assert policy.model.fast.prepare(obs, policy.model.coefficients().timesteps).native is not None
+
+
+def test_large_batches_use_the_torch_path():
+    from kdp_lerobot.policy.fast_inference import NATIVE_MAX_TOKENS
+
+    policy = make_policy()
+    cfg = policy.config
+    b = NATIVE_MAX_TOKENS // cfg.horizon + 1
+    ctx = policy.model.fast.prepare(torch.randn(b, cfg.n_obs_steps, cfg.observation_dim), (5, 0))
+    assert ctx.native is None
+
+
+def test_capture_through_select_action_matches_torch_path():
+    policy = make_policy(noise_scheduler_type="DDIM", num_inference_steps=5)
+    obs = {
+        "observation.state": torch.randn(2, 24),
+        "observation.environment_state": torch.rand(2, 240),
+    }
+
+    def run():
+        policy.reset()
+        torch.manual_seed(0)
+        with policy.capture_routing() as rec:
+            action = policy.select_action(obs)
+        return action, rec.stack()
+
+    (a_native, w_native), (a_torch, w_torch) = both_paths(policy, run)
+    torch.testing.assert_close(a_native, a_torch, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(w_native, w_torch, atol=1e-5, rtol=1e-4)
+
+
+def test_disabled_or_unbuildable_kernel_falls_back(monkeypatch, tmp_path, caplog):
+    policy = make_policy(noise_scheduler_type="DDIM", num_inference_steps=3)
+    obs = torch.randn(1, 2, policy.config.observation_dim)
+    noise = torch.randn(1, 8, 2)
+    expected = policy.model.sample_actions(obs, noise=noise)
+    try:
+        native.library.cache_clear()
+        monkeypatch.setenv("KDP_NATIVE", "0")
+        assert not native.available()
+        torch.testing.assert_close(policy.model.sample_actions(obs, noise=noise), expected, atol=1e-5, rtol=1e-4)
+
+        native.library.cache_clear()
+        monkeypatch.setenv("KDP_NATIVE", "1")
+        monkeypatch.setenv("KDP_LEROBOT_CACHE", str(tmp_path))  # nothing cached: must build
+        monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+        with pytest.raises(RuntimeError, match="failed to build"):
+            native.build()
+        with caplog.at_level(logging.WARNING):
+            assert not native.available()
+        assert "native denoiser kernel unavailable" in caplog.text
+        torch.testing.assert_close(policy.model.sample_actions(obs, noise=noise), expected, atol=1e-5, rtol=1e-4)
+        assert list(tmp_path.iterdir()) == []  # no half-written library left behind
+    finally:
+        monkeypatch.undo()
+        native.library.cache_clear()
+    assert native.available()
