@@ -64,6 +64,8 @@ VARIANTS = [
     {"n_head": 4, "n_experts": 4, "top_k": 1},
     {"n_emb": 48, "n_head": 3, "expert_hidden_dim": 72},  # widths that are not multiples of the blocks
     {"n_obs_steps": 3, "horizon": 12},
+    {"use_moe": False, "horizon": 10},  # row counts that are not multiples of the 4-row blocks
+    {"horizon": 6},
 ]
 
 
@@ -88,17 +90,34 @@ def test_kernel_step_matches_torch_path(variant, batch):
 
 
 @pytest.mark.parametrize(
-    ("scheduler", "steps", "prediction_type"), [("DDPM", None, "epsilon"), ("DDIM", 10, "epsilon"), ("DDPM", 20, "sample")]
+    ("scheduler", "steps", "prediction_type", "clip_sample"),
+    [("DDPM", None, "epsilon", True), ("DDIM", 10, "epsilon", True), ("DDPM", 20, "sample", True),
+     ("DDIM", 10, "sample", True), ("DDPM", 20, "epsilon", False)],
 )
-def test_kernel_sampling_matches_reference(scheduler, steps, prediction_type):
+def test_kernel_sampling_matches_reference(scheduler, steps, prediction_type, clip_sample):
     """The whole loop in one C call: same result as diffusers' loop, with the same random draws."""
-    policy = make_policy(noise_scheduler_type=scheduler, num_inference_steps=steps, prediction_type=prediction_type)
+    policy = make_policy(noise_scheduler_type=scheduler, num_inference_steps=steps, prediction_type=prediction_type,
+                         clip_sample=clip_sample)
     obs = torch.randn(2, 2, policy.config.observation_dim)
     noise = torch.randn(2, 8, 2)
     fast = policy.model.sample_actions(obs, noise=noise, generator=torch.Generator().manual_seed(5))
     ref = policy.model.sample_actions_reference(obs, noise, generator=torch.Generator().manual_seed(5))
     torch.testing.assert_close(fast, ref, atol=1e-4, rtol=1e-4)
     assert policy.model.fast.prepare(obs, policy.model.coefficients().timesteps).native is not None
+
+
+def test_wrong_inputs_are_rejected_before_the_c_call():
+    policy = make_policy(noise_scheduler_type="DDIM", num_inference_steps=3)
+    cfg, fast = policy.config, policy.model.fast
+    ctx = fast.prepare(torch.randn(2, cfg.n_obs_steps, cfg.observation_dim), policy.model.coefficients().timesteps)
+    with pytest.raises(ValueError, match=r"shape \(2, 8, 2\)"):
+        ctx.native(torch.randn(3, cfg.horizon, 2), 0)  # another batch size: would overrun the buffers
+    with pytest.raises(ValueError, match="noise must be"):
+        ctx.native.sample(policy.model.coefficients(), torch.randn(2, cfg.horizon + 1, 2))
+    with pytest.raises(IndexError):
+        ctx.native(torch.randn(2, cfg.horizon, 2), 3)
+    out = ctx.native(torch.randn(2, cfg.horizon, 2, dtype=torch.float64).transpose(0, 1).contiguous().transpose(0, 1), 0)
+    assert out.shape == (2, cfg.horizon, 2) and out.dtype == torch.float32  # non-contiguous float64 is converted
 
 
 def test_large_batches_use_the_torch_path():
@@ -156,3 +175,20 @@ def test_disabled_or_unbuildable_kernel_falls_back(monkeypatch, tmp_path, caplog
         monkeypatch.undo()
         native.library.cache_clear()
     assert native.available()
+
+
+def test_damaged_cached_library_is_rebuilt(monkeypatch, tmp_path):
+    import shutil
+
+    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    monkeypatch.setenv("KDP_LEROBOT_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", f"{cc} -Wall")  # CC may carry arguments
+    try:
+        path = native.build()
+        path.write_bytes(b"not a shared library")  # e.g. a crash while writing it
+        native.library.cache_clear()
+        assert native.available()
+        assert path.stat().st_size > 1000
+    finally:
+        monkeypatch.undo()
+        native.library.cache_clear()

@@ -342,11 +342,15 @@ class FastDenoiser:
     def _native_dims(self, w: FastWeights, batch_size: int) -> list[int]:
         """The C kernel's dims vector (enum D_* in kernels/kdp_step.c)."""
         cfg = self.net.config
-        is_moe = w.layers[0].moe is not None
-        hidden = cfg.expert_hidden_dim if is_moe else w.layers[0].ffn[0].shape[1]
+        moe = w.layers[0].moe
+        if moe is not None:  # sizes from the weights themselves: they size the C workspace
+            n_experts, _, hidden = moe.stacked[0].shape
+            top_k = moe.module.top_k
+        else:
+            n_experts, top_k, hidden = 1, 1, w.layers[0].ffn[0].shape[1]
         return [batch_size, self.horizon, w.in_t.shape[0], self.d, self.n_head, self.n_memory,
-                len(w.layers), cfg.n_experts if is_moe else 1, cfg.top_k if is_moe else 1, hidden,
-                int(self.causal), native.ACTIVATION_CODES[cfg.ffn_activation], int(is_moe)]
+                len(w.layers), n_experts, top_k, hidden,
+                int(self.causal), native.ACTIVATION_CODES[cfg.ffn_activation], int(moe is not None)]
 
     def _native_step(self, w: FastWeights, ctx: DecisionContext, timesteps: tuple[int, ...],
                      dims: list[int]) -> native.NativeStep:

@@ -7,8 +7,12 @@ function as :meth:`FastDenoiser.step <kdp_lerobot.policy.fast_inference.FastDeno
 check it), from the same cached tensors.
 
 Building: ``cc -O3 -march=native`` (about a second), cached under ``$KDP_LEROBOT_CACHE`` or
-``~/.cache/kdp_lerobot``, keyed by the source, the compiler and the CPU's feature flags. Where no
-compiler works, or with ``KDP_NATIVE=0``, the PyTorch path runs instead (one warning says why).
+``~/.cache/kdp_lerobot`` (else a per-user folder in the temp dir), keyed by the source, the compiler
+and the CPU's feature flags; a damaged cached file is rebuilt. Where no compiler works, or with
+``KDP_NATIVE=0``, the PyTorch path runs instead (one warning says why).
+
+Top-k ties (exactly equal router logits) go to the lower expert index here; ``torch.topk`` does not
+promise an order, so on exact ties the two paths may choose different experts.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import hashlib
 import logging
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -32,70 +37,88 @@ from .sampling import StepCoefficients
 logger = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("kernels") / "kdp_step.c"
-FLAGS = ("-O3", "-march=native", "-ffp-contract=fast", "-std=c11", "-shared", "-fPIC")
+FLAGS = ("-O3", "-ffp-contract=fast", "-std=c11", "-shared", "-fPIC")
+#: Tuning for the build machine, tried in this order.
+ARCH_FLAGS = (("-march=native",), ("-mcpu=native",), ())
+COMPILE_TIMEOUT_S = 120
 ACTIVATION_CODES = {"silu": 0, "gelu": 1, "relu": 2}
 #: Pointer-table layout, mirrored from the C enums.
-N_GLOBAL, N_PER_LAYER, N_TIME = 6, 18, 3
+N_GLOBAL, N_PER_LAYER, N_TIME, N_FOLD = 6, 18, 3, 9
 
 
-def _cache_dir() -> Path:
+def _cache_dirs() -> list[Path]:
+    """Where to keep built kernels: the user's cache, else a per-user folder in the temp dir."""
     root = os.environ.get("KDP_LEROBOT_CACHE") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "kdp_lerobot"
     )
-    return Path(root)
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    return [Path(root), Path(tempfile.gettempdir()) / f"kdp_lerobot-{uid}"]
 
 
 def _cpu_flags() -> str:
+    """The CPU's feature flags (part of the cache key: the library is built with -march=native)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith(("flags", "Features")):
                 return line
     except OSError:
         pass
-    return platform.processor()
+    try:  # macOS
+        return subprocess.run(["sysctl", "-n", "machdep.cpu.brand_string", "machdep.cpu.features"],
+                              capture_output=True, text=True, errors="replace", timeout=10, check=False).stdout
+    except (OSError, subprocess.SubprocessError):
+        return platform.processor()
 
 
-def _compiler() -> str | None:
-    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+def _compiler() -> list[str] | None:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    return shlex.split(cc) if cc else None  # CC may carry arguments ("ccache gcc")
+
+
+def _run(cmd: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, capture_output=True, text=True, errors="replace", timeout=COMPILE_TIMEOUT_S, check=False)
 
 
 def build(force: bool = False) -> Path:
-    """Compile the kernel (or find it in the cache) and return the shared library's path."""
+    """Compile the kernel (or find it in the cache) and return the shared library's path.
+
+    Tries ``-march=native``, then ``-mcpu=native`` (compilers for ARM/POWER), then neither.
+    """
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set CC, or install gcc/clang)")
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
+    version = _run([*cc, "--version"]).stdout
     source = SOURCE.read_bytes()
     key = hashlib.sha256(b"\0".join([source, version.encode(), " ".join(FLAGS).encode(),
                                      _cpu_flags().encode(), platform.machine().encode()])).hexdigest()[:16]
-    lib = _cache_dir() / f"kdp_step-{key}.so"
-    if lib.exists() and not force:
-        return lib
-    lib.parent.mkdir(parents=True, exist_ok=True)
-    # Build to a temporary name and rename: concurrent processes never load a half-written file.
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
-    os.close(fd)
-    try:
-        res = subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True, check=False)
-        if res.returncode != 0:
-            raise RuntimeError(f"{cc} failed to build {SOURCE.name}:\n{res.stderr.strip()}")
-        os.replace(tmp, lib)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return lib
+    errors = []
+    for folder in _cache_dirs():
+        lib = folder / f"kdp_step-{key}.so"
+        if lib.exists() and not force:
+            return lib
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            # Build to a temporary name and rename: concurrent processes never load a half-written file.
+            fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
+            os.close(fd)
+        except OSError as exc:  # e.g. a read-only home: try the next folder
+            errors.append(f"{folder}: {exc}")
+            continue
+        try:
+            for arch in ARCH_FLAGS:
+                res = _run([*cc, *FLAGS, *arch, "-o", tmp, str(SOURCE), "-lm"])
+                if res.returncode == 0:
+                    os.replace(tmp, lib)
+                    return lib
+            raise RuntimeError(f"{' '.join(cc)} failed to build {SOURCE.name}:\n{res.stderr.strip()}")
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    raise RuntimeError("no writable cache folder for the kernel: " + "; ".join(errors))
 
 
-@cache
-def library() -> ctypes.CDLL | None:
-    """The loaded kernel, or None (PyTorch path) when disabled or unavailable."""
-    if os.environ.get("KDP_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
-        return None
-    try:
-        lib = ctypes.CDLL(str(build()))
-    except (OSError, RuntimeError) as exc:
-        logger.warning("KDP native denoiser kernel unavailable, using the PyTorch path (slower): %s", exc)
-        return None
+def _load(path: Path) -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(path))
     ptr = ctypes.c_void_p
     lib.kdp_workspace_floats.argtypes = [ptr]
     lib.kdp_workspace_floats.restype = ctypes.c_int64
@@ -106,6 +129,21 @@ def library() -> ctypes.CDLL | None:
     lib.kdp_prepare.argtypes = [ptr] * 4
     lib.kdp_prepare.restype = ctypes.c_int
     return lib
+
+
+@cache
+def library() -> ctypes.CDLL | None:
+    """The loaded kernel, or None (PyTorch path) when disabled or unavailable."""
+    if os.environ.get("KDP_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    try:
+        try:
+            return _load(build())
+        except (OSError, AttributeError):  # a damaged cached file: build it again once
+            return _load(build(force=True))
+    except (OSError, AttributeError, RuntimeError, subprocess.SubprocessError) as exc:
+        logger.warning("KDP native denoiser kernel unavailable, using the PyTorch path (slower): %s", exc)
+        return None
 
 
 def available() -> bool:
@@ -129,6 +167,9 @@ def fold_memory(dims: list[int], tables: list[Tensor], tokens: Tensor) -> None:
     (``kdp_prepare``; ``tables``: per layer the 9 tensors of enum F_* in kdp_step.c)."""
     lib = library()
     assert lib is not None
+    n_layers = dims[6]
+    if len(tables) != N_FOLD * n_layers or tokens.shape != (dims[0] * (dims[5] - 1), dims[3]):
+        raise ValueError(f"fold_memory: {len(tables)} tensors / tokens {tuple(tokens.shape)} do not match dims {dims}")
     dims_c = (ctypes.c_int64 * len(dims))(*dims)
     scratch = torch.empty(3 * dims[3], dtype=torch.float32)
     ptrs = pointer_table(tables)
@@ -139,6 +180,8 @@ class NativeStep:
     """One decision's call state for the C kernel: dims, pointer tables, workspace and output buffers.
 
     ``tensors`` keeps every tensor whose address is in a table alive for as long as this object is.
+    One object serves one decision at a time: its workspace is shared by its calls, so do not call
+    it from two threads at once (the C call releases the GIL).
     """
 
     def __init__(self, dims: list[int], weight_ptrs: list[Tensor | None], time_tables: TimeTables,
@@ -146,6 +189,11 @@ class NativeStep:
         lib = library()
         assert lib is not None
         self.lib = lib
+        n_layers = dims[6]
+        if len(weight_ptrs) != N_GLOBAL + N_PER_LAYER * n_layers or any(
+            len(t) != N_TIME * n_layers for t in time_tables.tables
+        ):
+            raise ValueError(f"NativeStep: pointer tables do not match dims {dims}")
         self.dims = (ctypes.c_int64 * len(dims))(*dims)
         self.out_shape = (dims[0], dims[1], dims[2])  # B, H, A
         self.tensors = [t for t in weight_ptrs if t is not None] + [*(wsum or []), *(ssum or [])]
@@ -159,10 +207,20 @@ class NativeStep:
         self._capture = (None if self.wsum is None else ctypes.addressof(self.wsum),
                          None if self.ssum is None else ctypes.addressof(self.ssum))
 
+    def _checked(self, sample: Tensor, what: str, copy: bool = False) -> Tensor:
+        """``sample`` as contiguous CPU float32 of this decision's shape; the C code trusts its size."""
+        if tuple(sample.shape) != self.out_shape or sample.device.type != "cpu":
+            raise ValueError(
+                f"{what} must be a CPU tensor of shape {self.out_shape} (batch, horizon, action) for this "
+                f"decision, got {tuple(sample.shape)} on {sample.device}"
+            )
+        return sample.to(dtype=torch.float32, copy=copy).contiguous()
+
     def __call__(self, sample: Tensor, i: int) -> Tensor:
         """Denoiser output [B, H, A] at the schedule's i-th step for ``sample`` [B, H, A]."""
-        if not sample.is_contiguous():
-            sample = sample.contiguous()
+        if not 0 <= i < len(self.time_tables.addresses):
+            raise IndexError(f"step {i} outside the schedule's {len(self.time_tables.addresses)} steps")
+        sample = self._checked(sample, "sample")
         out = torch.empty(self.out_shape, dtype=torch.float32)
         self.lib.kdp_step(*self._head, self.time_tables.addresses[i], sample.data_ptr(), out.data_ptr(),
                           self._work, *self._capture)
@@ -175,7 +233,9 @@ class NativeStep:
         The scheduler's noise draws are made here first, with the same generator in the same order
         as the step-by-step loop makes them (the denoiser itself draws nothing).
         """
-        sample = noise.to(dtype=torch.float32, copy=True).contiguous()
+        if coef.num_steps != len(self.time_tables.addresses):
+            raise ValueError(f"{coef.num_steps} coefficients for a {len(self.time_tables.addresses)}-step schedule")
+        sample = self._checked(noise, "noise", copy=True)
         draws = [
             torch.randn(sample.shape, generator=generator, dtype=sample.dtype) if draw else None
             for draw in coef.draws_noise

@@ -102,6 +102,13 @@ static void layer_norm(const float *restrict x, int64_t R, int64_t d, const floa
 /* exp(x) by range reduction and a degree-6 polynomial (Cephes expf, ~1 ulp) on 16 floats at once,
  * with GCC/Clang vector extensions: libm's expf is scalar and the auto-vectorizer does not turn the
  * bit-level 2^n into vector code. The compiler lowers the 64-byte vectors to what the CPU has. */
+#if defined(__has_builtin)
+#if __has_builtin(__builtin_convertvector)
+#define KDP_VECTOR_EXP 1
+#endif
+#endif
+
+#ifdef KDP_VECTOR_EXP
 typedef float v16f __attribute__((vector_size(64)));
 typedef int32_t v16i __attribute__((vector_size(64)));
 
@@ -126,15 +133,18 @@ static inline v16f exp_v16(v16f x) {
     p = p * r * r + r + 1.0f;
     return p * (v16f)((ni + 127) << 23); /* times 2^n */
 }
+#endif /* KDP_VECTOR_EXP; without it (old compilers) SiLU uses libm's scalar expf */
 
 static void silu(float *h, int64_t n) {
     int64_t i = 0;
+#ifdef KDP_VECTOR_EXP
     for (; i + 16 <= n; i += 16) {
         v16f v;
         memcpy(&v, h + i, sizeof v);
         v = v / (1.0f + exp_v16(-v));
         memcpy(h + i, &v, sizeof v);
     }
+#endif
     for (; i < n; i++) h[i] = h[i] / (1.0f + expf(-h[i]));
 }
 
