@@ -1,0 +1,103 @@
+"""Why a policy's episodes fail: classify every failed held-out episode by what happened.
+
+    .venv/bin/python scripts/failure_modes.py --policy checkpoints/kdp_small --episodes 30 --out docs/results/failures_kdp_small.json
+
+Runs one env per episode (seed 100000 + i, the benchmark's evaluation seeds; the sampler's noise
+seeded with the episode seed), DDIM-10 unless told otherwise. A crash is classified from the pose
+of the car that was hit, in the ego's frame at the moment of the crash:
+
+* rear-end: the other car is ahead (forward offset > 0) and heading the same way (within 30 deg);
+* hit from behind: the same, with the other car behind;
+* crossing/merging: any other relative heading (a conflict at a junction, a merge or the ring);
+
+and every failure also records the ego's speed, route position and braking at the end. Episodes here
+are not the batched benchmark's trajectories (a different noise stream), so the rates are a second,
+independent estimate, not a breakdown of kdp-benchmark's table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import kdp_lerobot  # noqa: F401  (registers the envs)
+from kdp_lerobot import spec
+from kdp_lerobot.evaluation.benchmark import load_policy_actor
+from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
+
+
+def classify_crash(env) -> dict:
+    e = env.ego
+    hit = [c for c in env.cars if c.crashed_at is not None and abs(c.crashed_at - env.time) < 0.2]
+    out = {"ego_speed": round(float(e.speed), 2), "ego_s": round(float(e.s), 1), "ego_acc": round(float(e.acceleration), 2)}
+    if not hit:
+        return {**out, "kind": "unknown"}
+    c = min(hit, key=lambda car: float(np.hypot(*(car.pos - e.pos))))
+    rel = c.pos - e.pos
+    cos, sin = np.cos(e.heading), np.sin(e.heading)
+    forward, left = rel[0] * cos + rel[1] * sin, -rel[0] * sin + rel[1] * cos
+    dheading = float(np.degrees((c.heading - e.heading + np.pi) % (2 * np.pi) - np.pi))
+    if abs(dheading) < 30:
+        kind = "rear-end" if forward > 0 else "hit from behind"
+    else:
+        kind = "crossing/merging"
+    return {**out, "kind": kind, "other_speed": round(float(c.v), 2), "forward": round(float(forward), 1),
+            "left": round(float(left), 1), "relative_heading_deg": round(dheading)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--policy", required=True, help="a pretrained_model directory")
+    p.add_argument("--episodes", type=int, default=30, help="per scenario")
+    p.add_argument("--scenarios", nargs="+", default=list(spec.SCENARIOS))
+    p.add_argument("--noise-scheduler", default="DDIM")
+    p.add_argument("--num-inference-steps", type=int, default=10)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=None, help="write the per-episode records as JSON")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps)
+    records = []
+    for scenario in args.scenarios:
+        env = gym.make(f"kdp_lerobot/{scenario}-v0")
+        for i in tqdm(range(args.episodes), desc=scenario):
+            seed = EVAL_SEED_BASE + i
+            obs, _ = env.reset(seed=seed)
+            actor.reset(seed=seed)
+            term = trunc = False
+            info = {}
+            while not (term or trunc):
+                obs, _, term, trunc, info = env.step(actor.act([env], [obs])[0])
+            if info.get("is_success"):
+                continue
+            u = env.unwrapped
+            if u.ego.crashed:
+                rec = classify_crash(u)
+            elif u.out_of_road():
+                rec = {"kind": "off road", "ego_speed": round(float(u.ego.speed), 2), "ego_s": round(float(u.ego.s), 1)}
+            else:
+                rec = {"kind": "time limit", "ego_speed": round(float(u.ego.speed), 2), "ego_s": round(float(u.ego.s), 1)}
+            records.append({"scenario": scenario, "seed": seed, **rec})
+            tqdm.write(json.dumps(records[-1]))
+        env.close()
+    counts = Counter((r["scenario"], r["kind"]) for r in records)
+    kinds = sorted({k for _, k in counts})
+    print(f"\n{args.episodes} episodes per scenario, failures by kind:\n")
+    print("| scenario | " + " | ".join(kinds) + " |")
+    print("|---|" + "---|" * len(kinds))
+    for scenario in args.scenarios:
+        print(f"| {scenario} | " + " | ".join(str(counts.get((scenario, k), 0)) for k in kinds) + " |")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"policy": args.policy, "episodes_per_scenario": args.episodes,
+                       "sampler": f"{args.noise_scheduler}-{args.num_inference_steps}", "failures": records}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
