@@ -6,9 +6,12 @@ Runs one env per episode (seed 100000 + i, the benchmark's evaluation seeds; the
 seeded with the episode seed), DDIM-10 unless told otherwise. A crash is classified from the pose
 of the car that was hit, in the ego's frame at the moment of the crash:
 
-* rear-end: the other car is ahead (forward offset > 0) and heading the same way (within 30 deg);
+* rear-end: the other car is ahead (forward offset > 0), in line (lateral offset < 1.5 m) and heading
+  the same way (within 30 deg);
 * hit from behind: the same, with the other car behind;
-* crossing/merging: any other relative heading (a conflict at a junction, a merge or the ring);
+* side-by-side: heading the same way but beside the ego (lateral offset >= 1.5 m: a lane change, a
+  merge into the ring or onto the main road);
+* crossing: any other relative heading (a conflict with crossing or oncoming traffic);
 
 and every failure also records the ego's speed, route position and braking at the end. Episodes here
 are not the batched benchmark's trajectories (a different noise stream), so the rates are a second,
@@ -43,10 +46,12 @@ def classify_crash(env) -> dict:
     cos, sin = np.cos(e.heading), np.sin(e.heading)
     forward, left = rel[0] * cos + rel[1] * sin, -rel[0] * sin + rel[1] * cos
     dheading = float(np.degrees((c.heading - e.heading + np.pi) % (2 * np.pi) - np.pi))
-    if abs(dheading) < 30:
-        kind = "rear-end" if forward > 0 else "hit from behind"
+    if abs(dheading) >= 30:
+        kind = "crossing"
+    elif abs(left) >= 1.5:
+        kind = "side-by-side"
     else:
-        kind = "crossing/merging"
+        kind = "rear-end" if forward > 0 else "hit from behind"
     return {**out, "kind": kind, "other_speed": round(float(c.v), 2), "forward": round(float(forward), 1),
             "left": round(float(left), 1), "relative_heading_deg": round(dheading)}
 
