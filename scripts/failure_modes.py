@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 import kdp_lerobot  # noqa: F401  (registers the envs)
 from kdp_lerobot import spec
-from kdp_lerobot.evaluation.benchmark import load_policy_actor
+from kdp_lerobot.evaluation.benchmark import load_policy_actor, run_wave
 from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
 
 
@@ -72,23 +72,18 @@ def main() -> None:
     for scenario in args.scenarios:
         env = gym.make(f"kdp_lerobot/{scenario}-v0")
         for i in tqdm(range(args.episodes), desc=scenario):
-            seed = EVAL_SEED_BASE + i
-            obs, _ = env.reset(seed=seed)
-            actor.reset(seed=seed)
-            term = trunc = False
-            info = {}
-            while not (term or trunc):
-                obs, _, term, trunc, info = env.step(actor.act([env], [obs])[0])
-            if info.get("is_success"):
+            # One env per wave: the sampler is seeded with this episode's seed; the env is left at
+            # its final state, which is what the classification reads.
+            (result,) = run_wave([env], actor, [EVAL_SEED_BASE + i], [])
+            if result.success:
                 continue
             u = env.unwrapped
-            if u.ego.crashed:
+            if result.crashed:
                 rec = classify_crash(u)
-            elif u.out_of_road():
-                rec = {"kind": "off road", "ego_speed": round(float(u.ego.speed), 2), "ego_s": round(float(u.ego.s), 1)}
             else:
-                rec = {"kind": "time limit", "ego_speed": round(float(u.ego.speed), 2), "ego_s": round(float(u.ego.s), 1)}
-            records.append({"scenario": scenario, "seed": seed, **rec})
+                rec = {"kind": "off road" if result.out_of_road else "time limit",
+                       "ego_speed": round(float(u.ego.speed), 2), "ego_s": round(float(u.ego.s), 1)}
+            records.append({"scenario": scenario, "seed": result.seed, **rec})
             tqdm.write(json.dumps(records[-1]))
         env.close()
     counts = Counter((r["scenario"], r["kind"]) for r in records)
