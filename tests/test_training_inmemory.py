@@ -136,12 +136,13 @@ def test_documented_differences_from_lerobot_train(tmp_path):
     import json
 
     assert json.loads((ckpt / "config.json").read_text())["device"] == "cpu"
-    # checkpoint layout: pretrained_model with kdp_train.json, no training_state (no resume)
+    # checkpoint layout: pretrained_model with kdp_train.json, plus kdp-train's own training_state (resume)
     assert (ckpt / "kdp_train.json").is_file() and not (ckpt / "train_config.json").exists()
-    assert not (ckpt.parent / "training_state").exists()
+    assert (ckpt.parent / "training_state" / "training_step.json").is_file()
     assert (out / "train_log.jsonl").is_file()
     doc = (Path(__file__).resolve().parent.parent / "docs" / "training.md").read_text()
-    for row in ("drawn with replacement", "CPU only", "image or video features are refused", "`kdp_train.json`"):
+    for row in ("drawn with replacement", "CPU only", "image or video features are refused", "`kdp_train.json`",
+                "`kdp-train --resume`"):
         assert row in doc
 
 
@@ -170,3 +171,113 @@ def test_stratify_flag_trains_and_is_recorded(tmp_path):
     assert record["stratify"] is True
     assert main(["--dataset-root", str(SAMPLE), "--steps", "2", "--batch-size", "2", "--stratify",
                  "--output-dir", str(tmp_path / "too_small"), "--no-progress"]) == 2
+
+
+# -- EMA, resume, init-from ------------------------------------------------------------------------
+#: A policy small enough for a step in milliseconds; a large LR without warm-up makes the weights move
+#: by far more than the tolerances below.
+TINY = ["preset=custom", "n_emb=32", "n_head=2", "n_layer=1", "optimizer_lr=0.01", "scheduler_warmup_steps=0"]
+
+
+@pytest.fixture
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _tiny(out, *extra, steps=4, policy=TINY):
+    return main(["--dataset-root", str(SAMPLE), "--steps", str(steps), "--batch-size", "4", "--log-freq", "1",
+                 "--output-dir", str(out), "--no-progress", *extra, "--policy", *policy])
+
+
+def _weights(path):
+    from safetensors.torch import load_file
+
+    return load_file(str(path))
+
+
+def test_ema_weights_equal_a_hand_computed_average_from_the_init(tmp_path, one_thread):
+    import json
+
+    assert _tiny(tmp_path / "base", steps=1) == 0
+    init = tmp_path / "base" / "checkpoints" / "last" / "pretrained_model"
+    run = tmp_path / "ema"
+    assert _tiny(run, "--ema-decay", "0.9", "--init-from", str(init), "--save-freq", "1", steps=3) == 0
+    ema = _weights(init / "model.safetensors")  # --init-from: the average starts at the given weights
+    for t in range(3):
+        folder = run / "checkpoints" / f"{t + 1:06d}"
+        raw = _weights(folder / "training_state" / "policy_raw.safetensors")
+        saved = _weights(folder / "pretrained_model" / "model.safetensors")
+        d = min(0.9, (1 + t) / (10 + t))
+        ema = {k: d * ema[k] + (1 - d) * raw[k] for k in raw}
+        assert saved.keys() == raw.keys()
+        assert max((saved[k] - raw[k]).abs().max().item() for k in raw) > 1e-3  # the EMA is not the raw weights
+        for k in raw:
+            torch.testing.assert_close(saved[k], ema[k], atol=1e-6, rtol=0, msg=k)
+    record = json.loads((run / "checkpoints" / "last" / "pretrained_model" / "kdp_train.json").read_text())
+    assert record["ema_decay"] == 0.9 and record["init_from"] == str(init.resolve())
+
+
+@pytest.mark.parametrize("ema", ["0", "0.9"])
+def test_resume_after_an_interrupted_checkpoint_equals_an_uninterrupted_run(tmp_path, monkeypatch, one_thread, ema):
+    import json
+    import os
+    import signal
+
+    from kdp_lerobot.training import inmemory
+
+    assert _tiny(tmp_path / "full", "--ema-decay", ema, "--save-freq", "2") == 0
+    run = tmp_path / "cut"
+    real = inmemory.save_training_state
+
+    def interrupted_at_4(folder, step, *args):
+        if step == 4:  # stopped while the step-4 checkpoint is being written: SIGTERM, or Ctrl-C
+            if ema == "0":
+                os.kill(os.getpid(), signal.SIGTERM)  # kdp-train turns it into a KeyboardInterrupt
+                raise AssertionError("SIGTERM did not stop the run")
+            raise KeyboardInterrupt
+        real(folder, step, *args)
+
+    monkeypatch.setattr(inmemory, "save_training_state", interrupted_at_4)
+    assert _tiny(run, "--ema-decay", ema, "--save-freq", "2") == 130
+    ckpts = run / "checkpoints"
+    assert (ckpts / "last").resolve().name == "000002" and not (ckpts / "000004").exists()
+    monkeypatch.setattr(inmemory, "save_training_state", real)
+    # left-out arguments come from kdp_train.json
+    assert main(["--resume", "--output-dir", str(run), "--no-progress", "--log-freq", "1"]) == 0
+    assert (ckpts / "last").resolve().name == "000004" and not list(ckpts.glob(".tmp-*"))
+    files = ["pretrained_model/model.safetensors"] + (["training_state/policy_raw.safetensors"] if ema != "0" else [])
+    for name in files:
+        want, got = _weights(tmp_path / "full" / "checkpoints" / "000004" / name), _weights(ckpts / "000004" / name)
+        assert want.keys() == got.keys()
+        for k in want:
+            torch.testing.assert_close(got[k], want[k], atol=1e-6, rtol=0, msg=f"{name}: {k}")
+    steps = [json.loads(line)["step"] for line in (run / "train_log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4]
+
+
+def test_resume_and_init_from_refuse_what_does_not_fit(tmp_path, capsys, one_thread):
+    def error(*argv):
+        assert main([*argv, "--no-progress"]) == 2
+        return capsys.readouterr().err
+
+    assert "does not exist" in error("--resume", "--output-dir", str(tmp_path / "nothing"))
+    (tmp_path / "empty").mkdir()
+    assert "no checkpoint to resume from" in error("--resume", "--output-dir", str(tmp_path / "empty"))
+    run = tmp_path / "run"
+    assert _tiny(run, steps=1) == 0
+    assert "already exists" in error("--dataset-root", str(SAMPLE), "--output-dir", str(run))
+    err = error("--resume", "--output-dir", str(run), "--seed", "1")
+    assert "seed differs" in err and "saved 0, given 1" in err
+    assert "overrides differs" in error("--resume", "--output-dir", str(run), "--policy", "preset=small")
+    ckpt = run / "checkpoints" / "last" / "pretrained_model"
+    base = ["--dataset-root", str(SAMPLE), "--steps", "1", "--batch-size", "4"]
+    assert "is not a LeRobot pretrained_model" in error(*base, "--output-dir", str(tmp_path / "a"),
+                                                        "--init-from", str(tmp_path))
+    assert "holds a 'kdp' policy" in error(*base, "--output-dir", str(tmp_path / "b"), "--init-from", str(ckpt),
+                                           "--policy-type", "diffusion")
+    err = error(*base, "--output-dir", str(tmp_path / "c"), "--init-from", str(ckpt))  # preset small, not TINY
+    assert "architecture differs" in err and "--policy overrides" in err
+    assert not (tmp_path / "c").exists(), "a refused init writes nothing"

@@ -17,22 +17,52 @@ checks each point):
   ``lerobot-train`` walks shuffled epochs;
 - **CPU only**, one process, no ``accelerate``, no mixed precision;
 - **no images or videos** (refused), and the dataset must fit the driving env's features;
-- checkpoints hold ``pretrained_model/`` only (with ``kdp_train.json`` instead of
-  ``train_config.json``): no ``training_state/``, so no ``--resume``;
+- checkpoints hold ``pretrained_model/`` (with ``kdp_train.json`` instead of ``train_config.json``)
+  and ``training_state/`` (optimizer, LR scheduler, RNG states, step, EMA weights; kdp-train's own
+  files, not LeRobot's, so ``lerobot-train --resume`` cannot read them, nor this one LeRobot's);
 - no periodic env evaluation, no Weights & Biases, no hub upload; the log is ``train_log.jsonl``.
+
+Options beyond ``lerobot-train``'s data path:
+
+- ``--ema-decay D`` (0 = off, the default): an exponential moving average of the policy's
+  parameters, updated after every optimizer step with decay ``min(D, (1 + t) / (10 + t))`` for the
+  t-th update (t = 0, 1, ...); buffers are copied. Kept on the CPU in float32. Every checkpoint's
+  ``pretrained_model`` then holds the EMA weights; the raw weights go to ``training_state/``.
+- ``--resume --output-dir DIR``: continue from ``DIR/checkpoints/last``. Arguments left out are
+  taken from the saved ``kdp_train.json``; those given must equal it (dataset, policy type,
+  overrides, steps, batch size, seed, stratify, EMA decay, init). The run is then the same as
+  an uninterrupted one (same batches, same noise, same weights). ``train_log.jsonl`` is appended
+  to, after dropping entries past the checkpoint's step.
+- ``--init-from PATH``: start from a ``pretrained_model``'s weights (same policy type and
+  architecture) instead of a random init, e.g. to fine-tune the previous DAgger round's policy;
+  normalization statistics still come from the new dataset.
+
+Checkpoints are written to ``checkpoints/.tmp-<step>/`` and renamed into place, then ``last`` is
+repointed, so an interrupted run (Ctrl-C, SIGTERM, a kill) never leaves a half-written checkpoint
+that ``--resume`` would pick up.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
+import random
+import shutil
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+#: The kdp_train.json fields that define a run: ``--resume`` refuses to continue with other values.
+RUN_FIELDS = ("dataset_root", "repo_id", "policy_type", "overrides", "steps", "batch_size", "seed", "stratify",
+              "ema_decay", "init_from")
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -140,23 +170,200 @@ def load_columns(repo_id: str, root: str | Path):
     return ds, columns
 
 
-def save_checkpoint(out_dir: Path, step: int, policy, pre, post, record: dict) -> Path:
-    ckpt = out_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
-    ckpt.mkdir(parents=True, exist_ok=True)
-    policy.save_pretrained(ckpt)
+class WeightEMA:
+    """Exponential moving average of a module's parameters (buffers are copied), on the CPU in float32.
+
+    ``update()`` after the t-th optimizer step (t = 0, 1, ...) does
+    ``shadow = d * shadow + (1 - d) * param`` with ``d = min(decay, (1 + t) / (10 + t))``: the warm-up
+    keeps the first steps from being dominated by the random init."""
+
+    def __init__(self, module: torch.nn.Module, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"--ema-decay must be in (0, 1) (0 turns it off), got {decay}")
+        self.decay, self.updates = decay, 0
+        self.names = [n for n, _ in module.named_parameters()]
+        self.buffer_names = [n for n, _ in module.named_buffers()]
+        # detached views of the live tensors: the optimizer updates them in place
+        self._params = [p.detach() for _, p in module.named_parameters()]
+        self._buffers = [b for _, b in module.named_buffers()]
+        self.shadow = {n: t.detach().to("cpu", torch.float32, copy=True)
+                       for n, t in zip(self.names + self.buffer_names, self._params + self._buffers)}
+        pairs = [(p, self.shadow[n]) for n, p in zip(self.names, self._params)]
+        fast = [(p, s) for p, s in pairs if p.dtype == torch.float32 and p.device.type == "cpu"]
+        self._fast_src, self._fast_dst = [p for p, _ in fast], [s for _, s in fast]
+        self._slow = [(p, s) for p, s in pairs if not (p.dtype == torch.float32 and p.device.type == "cpu")]
+
+    def current_decay(self) -> float:
+        t = self.updates
+        return min(self.decay, (1 + t) / (10 + t))
+
+    @torch.no_grad()
+    def update(self) -> None:
+        weight = 1.0 - self.current_decay()
+        if self._fast_dst:
+            torch._foreach_lerp_(self._fast_dst, self._fast_src, weight)
+        for src, dst in self._slow:
+            if dst.is_floating_point():
+                dst.lerp_(src.to("cpu", torch.float32), weight)
+            else:
+                dst.copy_(src)
+        for name, buf in zip(self.buffer_names, self._buffers):
+            self.shadow[name].copy_(buf)
+        self.updates += 1
+
+    def load_shadow(self, tensors: dict[str, torch.Tensor], updates: int) -> None:
+        missing = set(self.shadow) - set(tensors)
+        if missing:
+            raise ValueError(f"saved EMA weights lack {sorted(missing)[:5]}")
+        with torch.no_grad():
+            for name, t in self.shadow.items():
+                t.copy_(tensors[name])
+        self.updates = updates
+
+    @contextlib.contextmanager
+    def swapped_into(self, module: torch.nn.Module):
+        """The module holds the EMA weights inside the block and its own ones again after it."""
+        live = dict(module.named_parameters())
+        live.update(dict(module.named_buffers()))
+        saved = {n: t.detach().clone() for n, t in live.items()}
+        with torch.no_grad():
+            for n, t in live.items():
+                t.copy_(self.shadow[n])
+        try:
+            yield module
+        finally:
+            with torch.no_grad():
+                for n, t in live.items():
+                    t.copy_(saved[n])
+
+
+def _rng_state(gen: torch.Generator) -> dict:
+    np_state = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "batch_generator": gen.get_state(),
+            "numpy_keys": torch.from_numpy(np_state[1].astype(np.int64)),
+            "numpy_rest": [int(np_state[2]), int(np_state[3]), float(np_state[4])],
+            "python": random.getstate()}
+
+
+def _set_rng_state(state: dict, gen: torch.Generator) -> None:
+    torch.set_rng_state(state["torch"])
+    gen.set_state(state["batch_generator"])
+    pos, has_gauss, cached = state["numpy_rest"]
+    np.random.set_state(("MT19937", state["numpy_keys"].numpy().astype(np.uint32), pos, has_gauss, cached))
+    random.setstate(state["python"])
+
+
+def save_training_state(folder: Path, step: int, optimizer, scheduler, gen: torch.Generator, policy,
+                        ema: WeightEMA | None, loss_ema: float | None, wall_time_s: float) -> None:
+    """What ``--resume`` needs beyond ``pretrained_model``: optimizer, scheduler, RNG states, step,
+    loss EMA and, with ``--ema-decay``, the EMA weights and the raw (trained) weights."""
+    from safetensors.torch import save_file, save_model
+
+    folder.mkdir(parents=True)
+    torch.save(optimizer.state_dict(), folder / "optimizer_state.pt")
+    if scheduler is not None:
+        torch.save(scheduler.state_dict(), folder / "scheduler_state.pt")
+    torch.save(_rng_state(gen), folder / "rng_state.pt")
+    if ema is not None:
+        save_file({k: v.contiguous() for k, v in ema.shadow.items()}, str(folder / "ema_shadow.safetensors"))
+        save_model(policy, str(folder / "policy_raw.safetensors"))
+    (folder / "training_step.json").write_text(json.dumps(
+        {"step": step, "loss_ema": loss_ema, "wall_time_s": wall_time_s,
+         "ema_updates": None if ema is None else ema.updates}, indent=1))
+
+
+def save_checkpoint(out_dir: Path, step: int, policy, pre, post, record: dict, write_state=None,
+                    ema: WeightEMA | None = None) -> Path:
+    """``checkpoints/<step>/{pretrained_model,training_state}``, written under a temporary name and
+    renamed into place, then ``checkpoints/last`` repointed: an interrupted write leaves ``last`` on
+    the previous complete checkpoint. ``write_state(folder)`` writes ``training_state``."""
+    root = out_dir / "checkpoints"
+    name = f"{step:06d}"
+    tmp = root / f".tmp-{name}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    ckpt = tmp / "pretrained_model"
+    ckpt.mkdir(parents=True)
+    with ema.swapped_into(policy) if ema is not None else contextlib.nullcontext():
+        policy.save_pretrained(ckpt)
     pre.save_pretrained(ckpt)
     post.save_pretrained(ckpt)
     (ckpt / "kdp_train.json").write_text(json.dumps(record, indent=1))
-    last = out_dir / "checkpoints" / "last"
-    if last.is_symlink() or last.exists():
-        last.unlink()
-    last.symlink_to(f"{step:06d}")
-    return ckpt
+    if write_state is not None:
+        write_state(tmp / "training_state")
+    final = root / name
+    if final.exists():  # left by an interrupted run past the checkpoint being resumed from
+        shutil.rmtree(final)
+    tmp.rename(final)
+    link = root / ".last-tmp"
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    link.symlink_to(name)
+    os.replace(link, root / "last")
+    return final / "pretrained_model"
+
+
+def saved_record(output_dir: str | Path) -> tuple[dict, Path]:
+    """The ``kdp_train.json`` of ``output_dir``'s last checkpoint and that checkpoint's folder, or a
+    ValueError saying why there is nothing to resume."""
+    out = Path(output_dir)
+    if not out.is_dir():
+        raise ValueError(f"--resume: output dir {out} does not exist (nothing to resume)")
+    last = out / "checkpoints" / "last"
+    if not last.exists():
+        raise ValueError(f"--resume: {out} has no checkpoint to resume from ({last} is missing)")
+    folder = last.resolve()
+    record_file = folder / "pretrained_model" / "kdp_train.json"
+    if not (folder / "training_state" / "training_step.json").is_file() or not record_file.is_file():
+        raise ValueError(f"--resume: {folder} has no training_state/ (written by a kdp-train without resume "
+                         "support?); it cannot be resumed")
+    return json.loads(record_file.read_text()), folder
+
+
+def _normalized(value):
+    return json.loads(json.dumps(value))
+
+
+def _check_same_run(saved: dict, wanted: dict) -> None:
+    for field in RUN_FIELDS:
+        have, want = saved.get(field, {"ema_decay": 0.0, "init_from": None}.get(field)), wanted[field]
+        if field == "dataset_root" and have is not None and Path(have).resolve() == Path(want).resolve():
+            continue
+        if _normalized(have) != _normalized(want):
+            raise ValueError(f"--resume: {field} differs from the saved run's kdp_train.json: saved {have!r}, "
+                             f"given {want!r}")
+
+
+def load_init_weights(policy, path: str | Path, policy_type: str) -> None:
+    """Load a pretrained_model's weights into ``policy``; CheckpointError when the folder is not a
+    checkpoint of ``policy_type`` or its tensors do not fit ``policy``'s architecture."""
+    from safetensors import safe_open
+    from safetensors.torch import load_model
+
+    from kdp_lerobot.evaluation.checkpoint import CheckpointError, check_pretrained_model
+
+    folder = Path(path)
+    check_pretrained_model(folder, require_type=policy_type)
+    want = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+    with safe_open(str(folder / "model.safetensors"), framework="pt") as f:
+        have = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    unexpected = sorted(set(have) - set(want))
+    shapes = [f"{k}: checkpoint {have[k]}, this policy {want[k]}" for k in sorted(set(have) & set(want))
+              if have[k] != want[k]]
+    hint = " (pass the --policy overrides the checkpoint was trained with; its config.json has them)"
+    if unexpected or shapes:
+        detail = "; ".join(shapes[:3] + [f"unexpected tensor {k}" for k in unexpected[:3]])
+        raise CheckpointError(f"--init-from {folder}: architecture differs from this policy's: {detail}{hint}")
+    missing, _ = load_model(policy, str(folder / "model.safetensors"), strict=False)
+    if missing:
+        raise CheckpointError(f"--init-from {folder}: architecture differs from this policy's: the checkpoint "
+                              f"lacks {', '.join(sorted(missing)[:3])}{hint}")
 
 
 def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, steps: int, batch_size: int,
           output_dir: str, seed: int = 0, save_freq: int | None = None, log_freq: int = 100,
-          progress: bool = True, stratify: bool = False) -> Path:
+          progress: bool = True, stratify: bool = False, ema_decay: float = 0.0, init_from: str | None = None,
+          resume: bool = False) -> Path:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from tqdm import tqdm
@@ -164,10 +371,25 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
     import lerobot_policy_kdp  # noqa: F401  (registers kdp)
 
     out = Path(output_dir)
-    if out.exists():
-        raise FileExistsError(f"output dir {out} already exists; choose a new one")
     if steps < 1 or batch_size < 1:
         raise ValueError(f"steps and batch size must be >= 1, got {steps} and {batch_size}")
+    if not 0.0 <= ema_decay < 1.0:
+        raise ValueError(f"--ema-decay must be in [0, 1) (0 turns it off), got {ema_decay}")
+    if init_from is not None:
+        init_from = str(Path(init_from).resolve())
+    record = {"dataset_root": str(dataset_root), "repo_id": repo_id, "policy_type": policy_type,
+              "overrides": overrides, "steps": steps, "batch_size": batch_size, "seed": seed, "stratify": stratify,
+              "ema_decay": float(ema_decay), "init_from": init_from}
+    if resume:
+        saved, resume_dir = saved_record(out)
+        _check_same_run(saved, record)
+        record["dataset_root"] = saved["dataset_root"]
+    elif out.exists():
+        raise FileExistsError(f"output dir {out} already exists; choose a new one (or --resume it)")
+    if init_from is not None and not resume:
+        from kdp_lerobot.evaluation.checkpoint import check_pretrained_model
+
+        check_pretrained_model(init_from, require_type=policy_type)  # before loading any data
     torch.manual_seed(seed)
     cfg_cls = PreTrainedConfig.get_choice_class(policy_type)
     if overrides.get("device", "cpu") != "cpu":
@@ -175,7 +397,16 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
                          "--policy.device=cuda for a GPU")
     cfg = cfg_cls(**{"push_to_hub": False, **overrides, "device": "cpu"})
     ds, columns = load_columns(repo_id, dataset_root)
+    record.update({"frames": int(len(columns["action"])), "episodes": int(ds.meta.total_episodes),
+                   "torch_threads": torch.get_num_threads()})
+    if resume:
+        for field in ("frames", "episodes"):
+            if saved.get(field) != record[field]:
+                raise ValueError(f"--resume: the dataset changed since the saved run: {field} was "
+                                 f"{saved.get(field)}, is {record[field]}")
     policy = make_policy(cfg, ds_meta=ds.meta)
+    if init_from is not None and not resume:
+        load_init_weights(policy, init_from, policy_type)
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
     sampler = WindowSampler(columns, columns["episode_index"].numpy(), cfg.observation_delta_indices,
                             cfg.action_delta_indices, getattr(cfg, "drop_n_last_frames", 0) or 0)
@@ -189,74 +420,153 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
     sched_cfg = cfg.get_scheduler_preset()
     scheduler = sched_cfg.build(optimizer, steps) if sched_cfg is not None else None
     gen = torch.Generator().manual_seed(seed)
-    out.mkdir(parents=True)
-    log = (out / "train_log.jsonl").open("w")
-    record = {"dataset_root": str(dataset_root), "repo_id": repo_id, "policy_type": policy_type,
-              "overrides": overrides, "steps": steps, "batch_size": batch_size, "seed": seed, "stratify": stratify,
-              "frames": int(len(columns["action"])), "episodes": int(ds.meta.total_episodes),
-              "torch_threads": torch.get_num_threads()}
+    ema = WeightEMA(policy, ema_decay) if ema_decay > 0 else None
+    start, loss_ema, wall0 = 0, None, 0.0
+    if resume:
+        start, loss_ema, wall0 = _load_training_state(resume_dir, policy, optimizer, scheduler, gen, ema)
+        for stale in (out / "checkpoints").glob(".tmp-*"):
+            shutil.rmtree(stale)
+        log_file = out / "train_log.jsonl"
+        kept = [line for line in (log_file.read_text().splitlines() if log_file.exists() else [])
+                if line.strip() and json.loads(line).get("step", 0) <= start]
+        log_file.write_text("".join(line + "\n" for line in kept))
+        log = log_file.open("a")
+        ckpt = resume_dir / "pretrained_model"
+    else:
+        out.mkdir(parents=True)
+        log = (out / "train_log.jsonl").open("w")
     policy.train()
-    t0, ema = time.perf_counter(), None
-    bar = tqdm(range(1, steps + 1), desc=f"train {policy_type}", disable=not progress)
-    for step in bar:
-        batch = pre(sampler.batch(batch_size, gen))
-        loss, info = policy.forward(batch)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"loss is {loss.item()} at step {step}")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), opt_cfg.grad_clip_norm or math.inf)
-        optimizer.step()
-        if scheduler is not None:
-            scheduler.step()
-        if hasattr(policy, "update"):
-            policy.update()
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
-        if step % log_freq == 0 or step == steps:
-            entry = {"step": step, "loss": loss.item(), "grad_norm": float(grad_norm),
-                     "lr": optimizer.param_groups[0]["lr"], "time_s": time.perf_counter() - t0}
-            entry.update({k: float(v) for k, v in (info or {}).items() if isinstance(v, (int, float))})
-            log.write(json.dumps(entry) + "\n")
-            log.flush()
-            bar.set_postfix(loss=f"{ema:.4f}")
-        if (save_freq and step % save_freq == 0) or step == steps:
-            record.update({"trained_steps": step, "wall_time_s": time.perf_counter() - t0, "loss_ema": ema})
-            ckpt = save_checkpoint(out, step, policy, pre, post, record)
-            policy.train()
-    log.close()
+    t0 = time.perf_counter() - wall0
+    bar = tqdm(range(start + 1, steps + 1), desc=f"train {policy_type}", disable=not progress,
+               initial=start, total=steps)
+    try:
+        for step in bar:
+            batch = pre(sampler.batch(batch_size, gen))
+            loss, info = policy.forward(batch)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"loss is {loss.item()} at step {step}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), opt_cfg.grad_clip_norm or math.inf)
+            optimizer.step()
+            if scheduler is not None:
+                scheduler.step()
+            if hasattr(policy, "update"):
+                policy.update()
+            if ema is not None:
+                ema.update()
+            loss_ema = loss.item() if loss_ema is None else 0.98 * loss_ema + 0.02 * loss.item()
+            if step % log_freq == 0 or step == steps:
+                entry = {"step": step, "loss": loss.item(), "grad_norm": float(grad_norm),
+                         "lr": optimizer.param_groups[0]["lr"], "time_s": time.perf_counter() - t0}
+                entry.update({k: float(v) for k, v in (info or {}).items() if isinstance(v, (int, float))})
+                log.write(json.dumps(entry) + "\n")
+                log.flush()
+                bar.set_postfix(loss=f"{loss_ema:.4f}")
+            if (save_freq and step % save_freq == 0) or step == steps:
+                wall = time.perf_counter() - t0
+                record.update({"trained_steps": step, "wall_time_s": wall, "loss_ema": loss_ema})
+
+                def write_state(folder, step=step, wall=wall):
+                    save_training_state(folder, step, optimizer, scheduler, gen, policy, ema, loss_ema, wall)
+
+                ckpt = save_checkpoint(out, step, policy, pre, post, record, write_state, ema)
+                policy.train()
+    finally:
+        log.close()
     return ckpt
+
+
+def _load_training_state(folder: Path, policy, optimizer, scheduler, gen, ema) -> tuple[int, float | None, float]:
+    from safetensors.torch import load_file, load_model
+
+    ts = folder / "training_state"
+    meta = json.loads((ts / "training_step.json").read_text())
+    if ema is not None:
+        load_model(policy, str(ts / "policy_raw.safetensors"))
+        ema.load_shadow(load_file(str(ts / "ema_shadow.safetensors")), meta["ema_updates"])
+    else:
+        load_model(policy, str(folder / "pretrained_model" / "model.safetensors"))
+    optimizer.load_state_dict(torch.load(ts / "optimizer_state.pt", weights_only=True))
+    if scheduler is not None:
+        scheduler.load_state_dict(torch.load(ts / "scheduler_state.pt", weights_only=True))
+    _set_rng_state(torch.load(ts / "rng_state.pt", weights_only=True), gen)
+    return int(meta["step"]), meta["loss_ema"], float(meta["wall_time_s"])
+
+
+#: Defaults of the arguments that define a run; with --resume, those left out come from kdp_train.json.
+RUN_DEFAULTS = {"policy_type": "kdp", "policy": [], "steps": 10000, "batch_size": 64, "seed": 0, "stratify": False,
+                "ema_decay": 0.0, "init_from": None}
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="kdp-train", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--dataset-root", required=True)
-    p.add_argument("--repo-id", default=None, help="default: local/<root folder name>")
-    p.add_argument("--policy-type", default="kdp", help="any registered LeRobot policy type (kdp, diffusion, act, ...)")
-    p.add_argument("--policy", nargs="*", default=[], metavar="KEY=VALUE",
+    keep = argparse.SUPPRESS  # left out: the default, or with --resume the saved run's value
+    p.add_argument("--dataset-root", default=keep, help="required unless --resume")
+    p.add_argument("--repo-id", default=keep, help="default: local/<root folder name>")
+    p.add_argument("--policy-type", default=keep,
+                   help="any registered LeRobot policy type (kdp, diffusion, act, ...); default: kdp")
+    p.add_argument("--policy", nargs="*", default=keep, metavar="KEY=VALUE",
                    help="config overrides, e.g. preset=small use_moe=false horizon=8")
-    p.add_argument("--steps", type=int, default=10000)
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=keep, help="default: 10000")
+    p.add_argument("--batch-size", type=int, default=keep, help="default: 64")
+    p.add_argument("--seed", type=int, default=keep, help="default: 0")
     p.add_argument("--save-freq", type=int, default=None, help="also checkpoint every N steps")
     p.add_argument("--log-freq", type=int, default=100)
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--output-dir", required=True)
-    p.add_argument("--stratify", action="store_true",
+    p.add_argument("--stratify", action="store_true", default=keep,
                    help="every batch holds all tasks in equal shares (the mutual-information term is then "
                         "estimated over all knowledge categories in every step, as in Mod-Squad)")
+    p.add_argument("--ema-decay", type=float, default=keep,
+                   help="keep an EMA of the weights with this decay (warm-up min(D, (1+t)/(10+t))); checkpoints "
+                        "then hold the EMA weights. Default: 0 (off)")
+    p.add_argument("--init-from", default=keep, metavar="PRETRAINED_MODEL",
+                   help="start from this checkpoint's weights (same policy type and architecture) instead of a "
+                        "random init; normalization stats still come from --dataset-root")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --output-dir from checkpoints/last; other run arguments, if given, "
+                        "must equal the saved kdp_train.json")
     p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    repo_id = args.repo_id or f"local/{Path(args.dataset_root).name}"
+    args = vars(p.parse_args(argv))
+    if args["threads"]:
+        torch.set_num_threads(args["threads"])
     try:
-        ckpt = train(args.dataset_root, repo_id, args.policy_type, parse_overrides(args.policy), args.steps,
-                     args.batch_size, args.output_dir, args.seed, args.save_freq, args.log_freq, not args.no_progress,
-                     stratify=args.stratify)
+        if args["resume"]:
+            saved, _ = saved_record(args["output_dir"])
+            saved_args = {"dataset_root": saved["dataset_root"], "repo_id": saved["repo_id"],
+                          "policy": None, **{k: saved.get(k, v) for k, v in RUN_DEFAULTS.items() if k != "policy"}}
+            run = {**saved_args, **args}
+            overrides = parse_overrides(args["policy"]) if "policy" in args else saved["overrides"]
+        else:
+            if "dataset_root" not in args:
+                p.error("--dataset-root is required (unless --resume)")
+            run = {**RUN_DEFAULTS, **args}
+            run.setdefault("repo_id", f"local/{Path(run['dataset_root']).name}")
+            overrides = parse_overrides(run["policy"])
+        in_main_thread = threading.current_thread() is threading.main_thread()
+        if in_main_thread:
+            previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM ends the run like Ctrl-C
+        try:
+            ckpt = train(run["dataset_root"], run["repo_id"], run["policy_type"], overrides, run["steps"],
+                         run["batch_size"], run["output_dir"], run["seed"], run["save_freq"], run["log_freq"],
+                         not run["no_progress"], stratify=run["stratify"], ema_decay=run["ema_decay"],
+                         init_from=run["init_from"], resume=run["resume"])
+        finally:
+            if in_main_thread:
+                signal.signal(signal.SIGTERM, previous)
     except (ValueError, FileExistsError) as err:
         print(f"kdp-train: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"kdp-train: interrupted; checkpoints/last is the last complete checkpoint: continue with "
+              f"kdp-train --resume --output-dir {args['output_dir']}", file=sys.stderr)
+        return 130
     print(f"checkpoint: {ckpt}")
     return 0
 
