@@ -99,6 +99,10 @@ class DrivingEnv(AbstractEnv):
         once, at the first reset."""
         raise NotImplementedError
 
+    def _make_traffic(self, routes: list[Route]) -> Traffic:
+        """The traffic (cars and right-of-way rules) on these routes; called with the road."""
+        return Traffic(routes, keep_box_clear=self.KEEP_BOX_CLEAR)
+
     def _ego_start(self) -> tuple[int, float, float]:
         """(route index, arc length, speed) of the ego at reset."""
         raise NotImplementedError
@@ -144,7 +148,7 @@ class DrivingEnv(AbstractEnv):
             self.configure(options["config"])
         if not hasattr(self, "network"):
             self.network, self.routes = self._make_road()
-            self.traffic = Traffic(self.routes, keep_box_clear=self.KEEP_BOX_CLEAR)
+            self.traffic = self._make_traffic(self.routes)
             self._route_views = [RouteView.of(r) for r in self.routes]
         self.time = 0.0
         self.steps = 0

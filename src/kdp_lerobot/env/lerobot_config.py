@@ -1,6 +1,7 @@
 """``--env.type=kdp_driving`` for lerobot-eval / lerobot-train (imported by the plugin module).
 
     lerobot-eval --policy.path=... --env.type=kdp_driving --env.task=Roundabout-v0
+    lerobot-eval --policy.path=... --env.type=kdp_driving --env.task=Route-v0   # continuous routes
 """
 
 from __future__ import annotations
@@ -12,16 +13,29 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from kdp_lerobot import spec
-from kdp_lerobot.env.registration import ENV_SPECS
+from kdp_lerobot.env.registration import ENV_SPECS, ROUTE_ENV_SPECS, route_env_id
 
-TASKS = tuple(env_id.split("/", 1)[1] for env_id in ENV_SPECS)
+TASKS = tuple(env_id.split("/", 1)[1] for env_id in {**ENV_SPECS, **ROUTE_ENV_SPECS})
+
+
+def _task_id(text: str) -> str:
+    """``Route-v0`` for the continuous route (any case, with or without namespace and version),
+    else the scenario's ``<Name>-v0`` (``spec.scenario_name``'s spellings and errors)."""
+    route = route_env_id(text)
+    if route:
+        return route.split("/", 1)[1]
+    try:
+        return f"{spec.scenario_name(text)}-{spec.ENV_VERSION}"
+    except ValueError as err:
+        raise ValueError(f"{err}; or Route-{spec.ENV_VERSION} (the continuous route of blocks)") from None
 
 
 @EnvConfig.register_subclass("kdp_driving")
 @dataclass
 class KDPDrivingEnv(EnvConfig):
     """The kdp_lerobot driving scenarios. ``task`` is one of InRamp-v0, Intersection-v0, Roundabout-v0
-    (any spelling :func:`kdp_lerobot.spec.scenario_name` accepts, e.g. ``in_ramp`` or ``roundabout``)."""
+    (any spelling :func:`kdp_lerobot.spec.scenario_name` accepts, e.g. ``in_ramp`` or ``roundabout``),
+    or Route-v0, the continuous route of blocks (``env/route.py``)."""
 
     task: str | None = "InRamp-v0"
     fps: int = 10
@@ -40,7 +54,7 @@ class KDPDrivingEnv(EnvConfig):
 
     def __post_init__(self):
         try:
-            self.task = f"{spec.scenario_name(self.task or '')}-{spec.ENV_VERSION}"
+            self.task = _task_id(self.task or "")
         except ValueError as err:
             raise ValueError(f"env.task: {err}") from None
         if self.episode_length is not None and self.episode_length < 1:

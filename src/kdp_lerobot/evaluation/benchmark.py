@@ -3,6 +3,7 @@
     kdp-benchmark --policy outputs/train/kdp/checkpoints/last/pretrained_model --episodes 50
     kdp-benchmark --policy expert --episodes 50
     kdp-benchmark --policy rpid --episodes 50
+    kdp-benchmark --policy expert --scenarios Route --episodes 30   # continuous routes, per block type
 
 Episodes run in waves of ``--batch-envs`` envs stepped in lockstep, so the policy sees one batched
 observation per decision (a finished env keeps feeding its last observation until the wave ends;
@@ -162,6 +163,27 @@ def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | Non
         raise
 
 
+# -- continuous routes (kdp_lerobot/Route-v0): accepted besides the scenarios, with per-block metrics
+ROUTE = "Route"
+
+
+def scenarios_arg(text: str) -> list[str]:
+    """``spec.scenarios_arg``, plus ``Route`` (the continuous route; not part of ``all``)."""
+    from kdp_lerobot.env.registration import route_env_id
+
+    parts = [t for t in text.split(",") if t.strip()]
+    rest = [t for t in parts if not route_env_id(t)]
+    if not parts or rest:
+        scenarios = spec.scenarios_arg(",".join(rest) if parts else text)
+    else:
+        scenarios = []
+    return scenarios + ([ROUTE] if len(rest) < len(parts) else [])
+
+
+def _env_id(scenario: str) -> str:
+    return "kdp_lerobot/Route-v0" if scenario == ROUTE else spec.env_id(scenario)
+
+
 def run_wave(envs, actor, seeds: list[int], latencies: list[float]) -> list[EpisodeResult]:
     """Roll out one episode per env (seeded), stepping all envs together."""
     actor.reset(seeds)
@@ -195,6 +217,8 @@ def run_wave(envs, actor, seeds: list[int], latencies: list[float]) -> list[Epis
             reward=float(st["reward"]), steps=st["steps"], mean_speed=float(np.mean(st["speeds"])),
             acc_variance=float(np.var(st["accs"])),
         ))
+        if hasattr(env.unwrapped, "route_summary"):  # a route: how far it got, block by block
+            out[-1].route = env.unwrapped.route_summary(st["truncated"])
     return out
 
 
@@ -219,7 +243,7 @@ def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_
     t_start = time.perf_counter()
     with tqdm(total=episodes * len(scenarios), desc=f"benchmark {actor.name}", unit="ep", disable=not progress) as bar:
         for sc in scenarios:
-            envs = [gym.make(spec.env_id(sc), **kwargs) for _ in range(width)]
+            envs = [gym.make(_env_id(sc), **kwargs) for _ in range(width)]
             lat = latencies.setdefault(sc, [])
             for start in range(0, episodes, width):
                 seeds = [seed + i for i in range(start, min(start + width, episodes))]
@@ -233,10 +257,15 @@ def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_
     for sc, lat in latencies.items():
         summary[sc]["decision_latency_ms_median"] = float(np.median(lat) * 1000)
         summary[sc]["batch_envs"] = width
+    routes = [r.route for r in results if hasattr(r, "route")]
+    if routes:
+        from kdp_lerobot.env.route import route_metrics
+
+        summary[ROUTE]["route"] = route_metrics(routes)
     return {
         "policy": actor.name,
         "summary": summary,
-        "episodes": [r.to_dict() for r in results],
+        "episodes": [{**r.to_dict(), **({"route": r.route} if hasattr(r, "route") else {})} for r in results],
         "seeds": f"{seed}..{seed + episodes - 1} per scenario",
         "wall_time_s": time.perf_counter() - t_start,
         "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
@@ -249,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--policy", required=True, help="a pretrained_model directory, 'expert' or 'rpid'")
     p.add_argument("--label", default=None, help="name in the tables (default: the policy type)")
-    p.add_argument("--scenarios", type=spec.scenarios_arg, default="all", help=spec.SCENARIOS_HELP)
+    p.add_argument("--scenarios", type=scenarios_arg, default="all",
+                   help=spec.SCENARIOS_HELP + "; or Route, the continuous route of blocks (per-block metrics)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per scenario")
     p.add_argument("--seed", type=int, default=EVAL_SEED_BASE, help="episode i uses seed + i (held out from recording)")
     p.add_argument("--batch-envs", type=int, default=8, help="envs stepped together, one batched policy call")
@@ -284,6 +314,10 @@ def main(argv: list[str] | None = None) -> int:
     result["label"] = label
     table = markdown_table(result["summary"], label)
     lat = ", ".join(f"{sc} {m['decision_latency_ms_median']:.1f} ms" for sc, m in result["summary"].items())
+    if "route" in result["summary"].get(ROUTE, {}):
+        from kdp_lerobot.env.route import route_metrics_markdown
+
+        table += "\n\n" + route_metrics_markdown(result["summary"][ROUTE]["route"], label)
     print(table)
     print(f"median time per decision call (batch of up to {result['summary'][scenarios[0]]['batch_envs']} envs): {lat}")
     if args.out:
