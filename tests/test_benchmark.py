@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 from kdp_lerobot.evaluation import benchmark as bm
 from kdp_lerobot.evaluation.metrics import EpisodeResult, markdown_table, summarize
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_expert_benchmark_writes_json_and_markdown(tmp_path):
@@ -120,3 +123,24 @@ def test_sampling_policy_episodes_do_not_depend_on_batching(shipped_checkpoint):
     other = bm.benchmark(actor, ["Intersection"], 3, seed=200_000, batch_envs=3, progress=False,
                          max_episode_steps=12)
     assert [e["reward"] for e in other["episodes"]] != [e["reward"] for e in three["episodes"]]
+
+
+def test_seed_summary_means_spread_and_pooled_interval():
+    """scripts/seed_summary.py: mean and sample sd over seeds, and the pooled Wilson interval, by hand."""
+    import importlib.util
+
+    from kdp_lerobot.evaluation.metrics import wilson_interval
+
+    spec_ = importlib.util.spec_from_file_location("seed_summary", REPO_ROOT / "scripts" / "seed_summary.py")
+    mod = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(mod)
+
+    def result(success, collision):
+        return {"summary": {"InRamp": {"episodes": 10, "success_rate": success, "collision_rate": collision}}}
+
+    table = mod.summarize([("M", [result(0.9, 0.1), result(1.0, 0.0)])]).splitlines()
+    assert len(table) == 3
+    cells = [c.strip() for c in table[2].split("|")[1:-1]]
+    lo, hi = wilson_interval(19, 20)
+    assert cells == ["M", "InRamp", "2", "10", "0.950 +- 0.071", "0.90 / 1.00", f"0.950 [{lo:.2f}, {hi:.2f}]",
+                     "0.050 +- 0.071", "0.10 / 0.00"]

@@ -183,6 +183,8 @@ def test_shrinking_rules():
     assert dc.shrink("lerobot-eval --eval.batch_size=1") == "lerobot-eval --eval.batch_size=1"
     with pytest.raises(ValueError, match="004000"):
         dc.shrink("x --policy a/checkpoints/004000/pretrained_model")
+    assert dc.shrink("for seed in 0 1 2; do kdp-train --seed $seed; done") == \
+        "for seed in 0; do kdp-train --seed $seed; done"
     loop = "for s in 005000 010000; do\n  echo $s\ndone"
     [(_, got)] = dc._shell_commands(list(enumerate(loop.splitlines(), 1)))
     assert dc.shrink(got) == "for s in 000001 000002; do\necho $s\ndone"
