@@ -198,3 +198,18 @@ def test_task_string_through_the_lerobot_env_config():
         vec.step(np.zeros((1, 2), dtype=np.float32))
     finally:
         vec.close()
+
+
+def test_benchmark_takes_the_route_and_reports_blocks():
+    from kdp_lerobot.env.route import route_metrics_markdown
+    from kdp_lerobot.evaluation.benchmark import ExpertActor, benchmark, scenarios_arg
+
+    assert scenarios_arg("Route") == ["Route"] and scenarios_arg("in_ramp,route-v0") == ["InRamp", "Route"]
+    assert scenarios_arg("all") == list(spec.SCENARIOS)  # "all" stays the trained scenarios
+    result = benchmark(ExpertActor(), ["Route"], 1, seed=0, progress=False, max_episode_steps=30)
+    m = result["summary"]["Route"]["route"]
+    assert m["episodes"] == 1 and sorted(m["block_types"]) == sorted(BLOCK_TYPES)
+    first = result["episodes"][0]["route"]
+    assert first["outcome"] == "time_limit" and first["end_block"] == 0 and first["blocks_passed"] == 0
+    assert m["block_types"][first["blocks"][0]]["time_limit"] == 1
+    assert "| block type | in dataset |" in route_metrics_markdown(m)

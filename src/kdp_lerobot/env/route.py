@@ -757,6 +757,7 @@ class RouteEnv(DrivingEnv):
             "route_length": float(self._route_goal),
             "outcome": info_outcome,
             "end_block": None if info_outcome in (None, "success") else k,
+            "towed_gridlocked": self.towed_gridlocked,  # background cars towed out of a gridlock
         }
 
 
@@ -781,6 +782,7 @@ def route_metrics(summaries: list[dict]) -> dict:
         "route_completion": float(np.mean([r["route_completion"] for r in summaries])),
         "blocks_passed": float(np.mean([r["blocks_passed"] for r in summaries])),
         "blocks_per_route": float(np.mean([len(r["blocks"]) for r in summaries])),
+        "towed_gridlocked": int(sum(r.get("towed_gridlocked", 0) for r in summaries)),
         "block_types": {k: per_type[k] for k in BLOCK_TYPES if k in per_type},
     }
 
@@ -788,7 +790,8 @@ def route_metrics(summaries: list[dict]) -> dict:
 def route_metrics_markdown(metrics: dict, label: str | None = None) -> str:
     """The per-block-type table of :func:`route_metrics`, with the route's means above it."""
     lines = [f"{label + ': ' if label else ''}{metrics['episodes']} routes of {metrics['blocks_per_route']:.1f} blocks, "
-             f"mean route completion {metrics['route_completion']:.3f}, mean blocks passed {metrics['blocks_passed']:.2f}",
+             f"mean route completion {metrics['route_completion']:.3f}, mean blocks passed {metrics['blocks_passed']:.2f}, "
+             f"background cars towed out of a gridlock {metrics.get('towed_gridlocked', 0)}",
              "", "| block type | in dataset | blocks | reached | passed | pass rate | crash | off road | time limit |",
              "|---|---|---|---|---|---|---|---|---|"]
     for kind, m in metrics["block_types"].items():
