@@ -131,6 +131,8 @@ def test_config_defaults_and_presets():
         ({"n_experts": 0}, r"n_experts must be >= 1"),
         ({"router_input": "lidar"}, r"router_input must be one of \['token', 'scene', 'token\+scene', 'task'\]"),
         ({"router_input": "token+scene", "use_moe": False}, r"router_input='token\+scene' needs use_moe=True"),
+        ({"masked_state_indices": [8, 8]}, r"masked_state_indices must be distinct integers >= 0"),
+        ({"masked_state_indices": [-1]}, r"masked_state_indices must be distinct integers >= 0"),
     ],
 )
 def test_config_validation_errors(kwargs, message):
@@ -157,6 +159,31 @@ def test_validate_features_errors():
     )
     only_env.validate_features()
     assert only_env.observation_dim == 10
+
+
+def test_masked_state_indices_hide_those_features_in_training_and_inference():
+    with pytest.raises(ValueError, match=r"masked_state_indices \[24\] are outside observation.state \(24 values\)"):
+        make_config(masked_state_indices=[8, 24]).validate_features()
+    torch.manual_seed(0)
+    masked = KDPPolicy(make_config(num_inference_steps=4, noise_scheduler_type="DDIM", masked_state_indices=[8, 10, 12]))
+    torch.manual_seed(0)
+    plain = KDPPolicy(make_config(num_inference_steps=4, noise_scheduler_type="DDIM"))
+    batch = training_batch(masked.config)
+    other = {k: v.clone() for k, v in batch.items()}
+    other["observation.state"][..., [8, 10, 12]] += 5.0  # only the masked features change
+    for policy, same in ((masked, True), (plain, False)):
+        losses = []
+        for b in (batch, other):
+            torch.manual_seed(1)
+            losses.append(policy.forward(b)[0].item())
+        assert (losses[0] == losses[1]) is same, (policy.config.masked_state_indices, losses)
+        policy.eval()
+        actions = []
+        for b in (batch, other):
+            obs = {k: b[k] for k in ("observation.state", "observation.environment_state")}
+            actions.append(policy.model.generate_actions(obs, generator=torch.Generator().manual_seed(2)))
+        assert torch.equal(actions[0], actions[1]) is same
+        policy.train()
 
 
 # -------------------------------------------------------------------------------------------------

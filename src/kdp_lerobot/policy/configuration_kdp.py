@@ -61,6 +61,12 @@ class KDPConfig(PreTrainedConfig):
     horizon: int = 8
     #: Actions executed before re-planning (paper: N_act = 1, i.e. one denoising run per decision).
     n_action_steps: int = 1
+    #: Indices of ``observation.state`` the policy does not see: set to 0 after normalization (the
+    #: middle of the feature's range), in training and at inference alike. Empty (the default): it
+    #: sees every feature. ``[8, 10, 12]`` hides the ego's last three accelerator commands
+    #: (docs/environment.md): a policy that sees them can learn to keep braking because it was
+    #: braking (the copycat problem of imitation with action history; docs/results.md).
+    masked_state_indices: list[int] = field(default_factory=list)
 
     #: Per feature type normalization. STATE and ENV (the LiDAR) are both min-max scaled to [-1, 1]
     #: (LeRobot's diffusion config leaves ENV unnormalized; here it is normalized on purpose, so the
@@ -189,6 +195,9 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(f"n_emb ({self.n_emb}) must be divisible by n_head ({self.n_head}).")
         if self.n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1. Got {self.n_obs_steps}.")
+        masked = list(self.masked_state_indices)
+        if any(not isinstance(i, int) or isinstance(i, bool) or i < 0 for i in masked) or len(set(masked)) != len(masked):
+            raise ValueError(f"masked_state_indices must be distinct integers >= 0. Got {self.masked_state_indices!r}.")
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1. Got {self.horizon}.")
         if self.n_action_steps < 1:
@@ -325,6 +334,14 @@ class KDPConfig(PreTrainedConfig):
         for key, ft in self.observation_features.items():
             if len(ft.shape) != 1:
                 raise ValueError(f"KDP needs 1-D observation features. Got {key} with shape {tuple(ft.shape)}.")
+        if self.masked_state_indices:
+            state = self.robot_state_feature
+            if state is None:
+                raise ValueError("masked_state_indices needs an 'observation.state' input feature.")
+            outside = [i for i in self.masked_state_indices if i >= state.shape[0]]
+            if outside:
+                raise ValueError(f"masked_state_indices {outside} are outside observation.state "
+                                 f"({state.shape[0]} values).")
 
     @property
     def observation_features(self) -> dict:

@@ -20,7 +20,7 @@ from diffusers.schedulers.scheduling_ddim import DDIMScheduler
 from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
 from .capture import RoutingRecorder
@@ -73,8 +73,15 @@ class KDPModel(nn.Module):
         return self._coefficients[n]
 
     def build_obs(self, batch: dict[str, Tensor]) -> Tensor:
-        """Concatenate the observation features: [B, n_obs, obs_dim]."""
-        return torch.cat([batch[k] for k in self.obs_keys], dim=-1)
+        """Concatenate the observation features: [B, n_obs, obs_dim], with the state features of
+        ``masked_state_indices`` set to 0 (the one place both training and inference read)."""
+        parts = [batch[k] for k in self.obs_keys]
+        masked = self.config.masked_state_indices
+        if masked:
+            j = self.obs_keys.index(OBS_STATE)
+            parts[j] = parts[j].clone()
+            parts[j][..., list(masked)] = 0.0
+        return torch.cat(parts, dim=-1)
 
     # ---------------------------------------------------------------------------------------------
     # Training.
