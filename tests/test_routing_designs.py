@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import os
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -77,8 +79,14 @@ SHIPPED_ROUTING = torch.tensor([0.08020255, 0.13384654, 0.12583148, 0.14136454, 
                                 0.09690789, 0.08877915])
 
 
+#: KDP-small v2, the checkpoint shipped before the routing designs existed (token routing; its
+#: config.json has no router_input field). Kept in checkpoints/ as the DAgger round-1 driver.
+V2_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "kdp_small_v2"
+
+
 @pytest.mark.parametrize("backend", ["native", "module"])
-def test_shipped_checkpoint_actions_unchanged(shipped_checkpoint, backend):
+def test_v2_checkpoint_actions_unchanged(backend):
+    shipped_checkpoint = V2_CHECKPOINT
     if backend == "native" and not native.available():
         pytest.skip("the kernel is not available here")
     policy = KDPPolicy.from_pretrained(str(shipped_checkpoint)).eval()
