@@ -1,6 +1,7 @@
 """Merge kdp-benchmark results into one markdown table (per scenario, one row per model).
 
     .venv/bin/python scripts/results_table.py outputs/bench/expert outputs/bench/kdp_small_ddim10 ...
+    .venv/bin/python scripts/results_table.py docs/results/rpid.json outputs/bench/kdp_small_ddim10
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from kdp_lerobot.evaluation.metrics import markdown_table
 
 
 def main(dirs: list[str]) -> None:
-    results = [json.loads((Path(d) / "results.json").read_text()) for d in dirs]
+    # a kdp-benchmark output folder, or a results.json copied elsewhere (docs/results/*.json)
+    results = [json.loads((Path(d) if d.endswith(".json") else Path(d) / "results.json").read_text()) for d in dirs]
     lines = []
     for i, r in enumerate(results):
         table = markdown_table(r["summary"], r.get("label", r["policy"])).splitlines()
