@@ -142,7 +142,7 @@ def test_documented_differences_from_lerobot_train(tmp_path):
     assert (out / "train_log.jsonl").is_file()
     doc = (Path(__file__).resolve().parent.parent / "docs" / "training.md").read_text()
     for row in ("drawn with replacement", "CPU only", "image or video features are refused", "`kdp_train.json`",
-                "`kdp-train --resume`"):
+                "| resume | `--resume` continues from `checkpoints/last`"):
         assert row in doc
 
 
