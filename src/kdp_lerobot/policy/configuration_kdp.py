@@ -318,22 +318,7 @@ class KDPConfig(PreTrainedConfig):
         return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
 
     def validate_features(self) -> None:
-        if self.action_feature is None:
-            raise ValueError("KDP needs an 'action' output feature.")
-        if len(self.action_feature.shape) != 1:
-            raise ValueError(f"KDP needs a 1-D action feature. Got shape {tuple(self.action_feature.shape)}.")
-        if self.robot_state_feature is None and self.env_state_feature is None:
-            raise ValueError(
-                "KDP needs at least one of 'observation.state' and 'observation.environment_state' "
-                "among the input features."
-            )
-        if self.image_features:
-            raise ValueError(
-                f"KDP does not support image inputs. Got {sorted(self.image_features)}."
-            )
-        for key, ft in self.observation_features.items():
-            if len(ft.shape) != 1:
-                raise ValueError(f"KDP needs 1-D observation features. Got {key} with shape {tuple(ft.shape)}.")
+        validate_low_dim_features(self, "KDP")
         if self.masked_state_indices:
             state = self.robot_state_feature
             if state is None:
@@ -434,3 +419,23 @@ def driving_features() -> dict:
         },
         "output_features": {"action": PolicyFeature(FeatureType.ACTION, (len(spec.ACTION_NAMES),))},
     }
+
+
+def validate_low_dim_features(config: PreTrainedConfig, policy: str) -> None:
+    """The feature checks KDP and IBC share: a 1-D action, at least one of the two low-dimensional
+    observations, each 1-D, and no images. ``policy`` names the policy in the errors; ``config``
+    needs an ``observation_features`` property (the features it concatenates)."""
+    if config.action_feature is None:
+        raise ValueError(f"{policy} needs an 'action' output feature.")
+    if len(config.action_feature.shape) != 1:
+        raise ValueError(f"{policy} needs a 1-D action feature. Got shape {tuple(config.action_feature.shape)}.")
+    if config.robot_state_feature is None and config.env_state_feature is None:
+        raise ValueError(
+            f"{policy} needs at least one of 'observation.state' and 'observation.environment_state' "
+            "among the input features."
+        )
+    if config.image_features:
+        raise ValueError(f"{policy} does not support image inputs. Got {sorted(config.image_features)}.")
+    for key, ft in config.observation_features.items():
+        if len(ft.shape) != 1:
+            raise ValueError(f"{policy} needs 1-D observation features. Got {key} with shape {tuple(ft.shape)}.")

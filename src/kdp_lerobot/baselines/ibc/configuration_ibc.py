@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
+from kdp_lerobot.policy.configuration_kdp import validate_low_dim_features
+
 _ACTIVATIONS = ("relu", "silu", "gelu")
 
 
@@ -164,20 +166,7 @@ class IBCConfig(PreTrainedConfig):
         return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
 
     def validate_features(self) -> None:
-        if self.action_feature is None:
-            raise ValueError("IBC needs an 'action' output feature.")
-        if len(self.action_feature.shape) != 1:
-            raise ValueError(f"IBC needs a 1-D action feature. Got shape {tuple(self.action_feature.shape)}.")
-        if self.robot_state_feature is None and self.env_state_feature is None:
-            raise ValueError(
-                "IBC needs at least one of 'observation.state' and 'observation.environment_state' "
-                "among the input features."
-            )
-        if self.image_features:
-            raise ValueError(f"IBC does not support image inputs. Got {sorted(self.image_features)}.")
-        for key, ft in self.observation_features.items():
-            if len(ft.shape) != 1:
-                raise ValueError(f"IBC needs 1-D observation features. Got {key} with shape {tuple(ft.shape)}.")
+        validate_low_dim_features(self, "IBC")
 
     @property
     def observation_features(self) -> dict:
