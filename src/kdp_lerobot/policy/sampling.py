@@ -104,14 +104,33 @@ def schedule_coefficients(
 Generators = torch.Generator | Sequence[torch.Generator] | None
 
 
+def per_sample_generators(generator: Generators, batch: int) -> list[torch.Generator] | None:
+    """The list of per-sample generators (checked to be one per row), or None for a single one."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return None
+    gens = list(generator)
+    if len(gens) != batch:
+        raise ValueError(f"{len(gens)} generators for a batch of {batch}: give one per sample")
+    return gens
+
+
 def randn(shape: tuple[int, ...], generator: Generators, device=None, dtype=torch.float32) -> Tensor:
     """Standard normal draws of ``shape``; with a list of generators, row b from ``generator[b]``
     (diffusers' ``randn_tensor``, so the reference path draws the same numbers)."""
-    if generator is not None and not isinstance(generator, torch.Generator):
-        generator = list(generator)
-        if len(generator) != shape[0]:
-            raise ValueError(f"{len(generator)} generators for a batch of {shape[0]}: give one per sample")
-    return randn_tensor(tuple(shape), generator=generator, device=torch.device(device or "cpu"), dtype=dtype)
+    gens = per_sample_generators(generator, shape[0])
+    return randn_tensor(tuple(shape), generator=gens if gens is not None else generator,
+                        device=torch.device(device or "cpu"), dtype=dtype)
+
+
+def rand(shape: tuple[int, ...], generator: Generators, device=None, dtype=torch.float32) -> Tensor:
+    """Uniform draws in [0, 1) of ``shape``, seeded as :func:`randn` (row b from ``generator[b]``)."""
+    gens = per_sample_generators(generator, shape[0])
+    if gens is None:
+        gen_device = generator.device if generator is not None else device
+        u = torch.rand(shape, generator=generator, device=gen_device, dtype=dtype)
+    else:
+        u = torch.stack([torch.rand(shape[1:], generator=g, device=g.device, dtype=dtype) for g in gens])
+    return u.to(device) if device is not None else u
 
 
 def scheduler_step(coef: StepCoefficients, i: int, model_output: Tensor, sample: Tensor,

@@ -15,7 +15,6 @@ depend on the batch it runs in. Without one, torch's global generator is used.
 # No `from __future__ import annotations`: LeRobot reads `IBCPolicy.__init__`'s `config` annotation
 # at runtime (issubclass check in its generic policy tests), so it must be the class, not a string.
 from collections import deque
-from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -24,51 +23,15 @@ from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
+from ...policy.sampling import Generators, per_sample_generators, rand, randn
 from .configuration_ibc import IBCConfig
-
-#: One generator for the whole batch, one per sample, or None (torch's global generator).
-Generators = torch.Generator | Sequence[torch.Generator] | None
 
 _ACTIVATION = {"relu": nn.ReLU, "silu": nn.SiLU, "gelu": nn.GELU}
 
 
-# -------------------------------------------------------------------------------------------------
-# Seeded draws: with a list of generators, row b of the batch comes from generator[b] alone.
-# -------------------------------------------------------------------------------------------------
-def _per_sample(generator: Generators, batch: int) -> list[torch.Generator] | None:
-    if generator is None or isinstance(generator, torch.Generator):
-        return None
-    gens = list(generator)
-    if len(gens) != batch:
-        raise ValueError(f"{len(gens)} generators for a batch of {batch}: give one per sample")
-    return gens
-
-
-def uniform(shape: tuple[int, ...], low: float, high: float, generator: Generators, device=None) -> Tensor:
-    """Uniform draws in [low, high) of ``shape`` (first dimension = batch)."""
-    gens = _per_sample(generator, shape[0])
-    if gens is None:
-        gen_device = generator.device if generator is not None else device
-        u = torch.rand(shape, generator=generator, device=gen_device)
-    else:
-        u = torch.stack([torch.rand(shape[1:], generator=g, device=g.device) for g in gens])
-    return (u.to(device) * (high - low) + low) if device is not None else u * (high - low) + low
-
-
-def normal(shape: tuple[int, ...], generator: Generators, device=None) -> Tensor:
-    """Standard normal draws of ``shape`` (first dimension = batch)."""
-    gens = _per_sample(generator, shape[0])
-    if gens is None:
-        gen_device = generator.device if generator is not None else device
-        out = torch.randn(shape, generator=generator, device=gen_device)
-    else:
-        out = torch.stack([torch.randn(shape[1:], generator=g, device=g.device) for g in gens])
-    return out.to(device) if device is not None else out
-
-
 def multinomial(probs: Tensor, n: int, generator: Generators) -> Tensor:
     """``n`` indices per row of ``probs`` [B, M], drawn with replacement."""
-    gens = _per_sample(generator, probs.shape[0])
+    gens = per_sample_generators(generator, probs.shape[0])
     if gens is None:
         if generator is not None and generator.device != probs.device:
             return torch.multinomial(probs.to(generator.device), n, True, generator=generator).to(probs.device)
@@ -143,8 +106,9 @@ class IBCModel(nn.Module):
             target = target.unsqueeze(1)
         target = target[:, : cfg.horizon].flatten(1)
         b = target.shape[0]
-        negatives = uniform((b, cfg.num_counter_examples, self.chunk_dim), -cfg.action_bound, cfg.action_bound,
-                            None, device=target.device).to(target.dtype)
+        bound = cfg.action_bound
+        negatives = rand((b, cfg.num_counter_examples, self.chunk_dim), None, target.device, target.dtype)
+        negatives = negatives * (2 * bound) - bound
         candidates = torch.cat([target[:, None, :], negatives], dim=1)
         energy = self.net.energy(self.net.encode(obs), candidates)
         logits = -energy / cfg.temperature
@@ -166,13 +130,13 @@ class IBCModel(nn.Module):
         b = obs.shape[0]
         z = self.net.encode(obs)
         m, bound = cfg.inference_samples, cfg.action_bound
-        cand = uniform((b, m, self.chunk_dim), -bound, bound, generator, device=obs.device).to(obs.dtype)
+        cand = rand((b, m, self.chunk_dim), generator, obs.device, obs.dtype) * (2 * bound) - bound
         sigma = cfg.inference_noise_init
         for _ in range(cfg.inference_iterations):
             probs = torch.softmax(-self.net.energy(z, cand) / cfg.inference_temperature, dim=1)
             idx = multinomial(probs, m, generator)
             cand = torch.gather(cand, 1, idx[:, :, None].expand(-1, -1, self.chunk_dim))
-            cand = (cand + sigma * normal(cand.shape, generator, device=obs.device).to(obs.dtype)).clamp_(-bound, bound)
+            cand = (cand + sigma * randn(tuple(cand.shape), generator, obs.device, obs.dtype)).clamp_(-bound, bound)
             sigma *= cfg.inference_noise_shrink
         best = self.net.energy(z, cand).argmin(dim=1)
         return cand[torch.arange(b, device=obs.device), best].view(b, cfg.horizon, self.action_dim)
