@@ -416,3 +416,35 @@ def test_capture_routing_for_design(router_input):
         w_native, s_native = run("native")
         torch.testing.assert_close(w_native, weights, atol=1e-5, rtol=1e-4)
         torch.testing.assert_close(s_native, selection)
+
+
+@pytest.mark.parametrize("router_input", ROUTER_INPUTS)
+def test_router_detach_keeps_routing_terms_off_the_shared_features(router_input):
+    """router_detach: the MI and balance terms train the routers only; the outputs do not change."""
+    outputs, shared_grads = {}, {}
+    for detach in (False, True):
+        policy = make_policy(router_input=router_input, router_detach=detach, n_emb=32, p_drop_attn=0.0)
+        cfg = policy.config
+        batch = training_batch(cfg, b=6)
+        obs = torch.cat([batch["observation.state"], batch["observation.environment_state"]], -1)
+        torch.manual_seed(3)
+        pred, routing = policy.model.denoiser(batch["action"], torch.randint(0, 100, (6,)), obs,
+                                              cfg.category_indices(batch, 6))
+        terms = routing_terms(routing, batch["task_index"])
+        aux = terms["balance_loss"] - terms["mi"]
+        named = dict(policy.model.denoiser.named_parameters())
+        routers = [p for n, p in named.items() if "router" in n]
+        shared = [p for n, p in named.items() if "router" not in n and ".ffn." not in n]
+        router_grads = torch.autograd.grad(aux, routers, retain_graph=True)
+        assert all(g.abs().sum() > 0 for g in router_grads)
+        grads = torch.autograd.grad(aux, shared, allow_unused=True)
+        shared_grads[detach] = sum(float(g.abs().sum()) for g in grads if g is not None)
+        outputs[detach] = pred.detach()
+    torch.testing.assert_close(outputs[True], outputs[False], rtol=0, atol=0)
+    assert shared_grads[False] > 0
+    assert shared_grads[True] == 0
+
+
+def test_router_detach_needs_moe():
+    with pytest.raises(ValueError, match="router_detach=True needs use_moe=True"):
+        KDPConfig(use_moe=False, router_detach=True, **driving_features())

@@ -137,6 +137,11 @@ class KDPConfig(PreTrainedConfig):
     #:   routers), chosen by the sample's task. Needs the task at inference (``batch["task"]``, the
     #:   strings of :attr:`task_names`), runs on the module path only (not in the C kernel).
     router_input: str = "token"
+    #: True: the routers read a stop-gradient copy of their input (token, scene encoding or both), so
+    #: the routing terms (MI, balance) and the routing choice train the routers alone and do not
+    #: reshape the token and scene features the denoiser shares with them. Training only: inference
+    #: is unchanged, and checkpoints without the key load as False.
+    router_detach: bool = False
     #: ``router_input="task"`` only: the ordered task strings; category j is ``task_names[j]``. A task
     #: string in the batch (``batch["task"]``, what LeRobot passes at inference and in training) maps
     #: to its position here; without task strings, ``batch[knowledge_key]`` (the dataset's
@@ -231,6 +236,8 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(
                 f"router_input must be one of {list(ROUTER_INPUTS)}. Got {self.router_input!r}."
             )
+        if self.router_detach and not self.use_moe:
+            raise ValueError("router_detach=True needs use_moe=True (a dense FFN has no router).")
         if self.router_input != "token" and not self.use_moe:
             raise ValueError(
                 f"router_input={self.router_input!r} needs use_moe=True (a dense FFN has no router)."

@@ -63,8 +63,10 @@ class SparseMoE(nn.Module):
     ``n_categories``: the categories of the ``"task"`` design (one router each)."""
 
     def __init__(self, dim: int, hidden: int, n_experts: int, top_k: int, activation: str = "silu",
-                 router_input: str = "token", n_categories: int = 0):
+                 router_input: str = "token", n_categories: int = 0, detach_input: bool = False):
         super().__init__()
+        # True: the routers read their input through a stop-gradient (KDPConfig.router_detach).
+        self.detach_input = detach_input
         self.dim, self.hidden, self.n_experts, self.top_k = dim, hidden, n_experts, top_k
         self.activation_name = activation
         self.act = ACTIVATIONS[activation]
@@ -108,6 +110,8 @@ class SparseMoE(nn.Module):
     def route(self, x2d: Tensor) -> RouterOutput:
         """Token routing of rows x2d [R, d] (``"token"``)."""
         # Softmax in float32: the balance and MI losses take logs of (averages of) these.
+        if self.detach_input:
+            x2d = x2d.detach()
         return self._topk(self.router(x2d).float().softmax(dim=-1))
 
     def _topk(self, probs: Tensor) -> RouterOutput:
@@ -124,6 +128,9 @@ class SparseMoE(nn.Module):
         """Router logits: [..., N] for the token designs (x [B, T, d] for "token+scene" and "task"),
         [B, N] for "scene"."""
         mode = self.router_input
+        if self.detach_input:
+            x = x.detach()
+            scene = scene.detach() if scene is not None else None
         if mode == "token":
             return self.router(x)
         if mode == "task":
