@@ -84,6 +84,8 @@ RULES: tuple[Rule, ...] = (
     Rule(r"(--threads )(\d+)(?:,\d+)+", r"\g<1>\g<2>", "a thread sweep `--threads A,B`", "`--threads A`"),
     Rule(r"(for seed in )(\d+)(?: \d+)+", r"\g<1>\g<2>", "a loop over training seeds `for seed in A B C`",
          "`for seed in A` (one seed)"),
+    Rule(r"(for step in )([^\s;]+)(?: [^\s;]+)+", r"\g<1>\g<2>", "a loop over checkpoints `for step in A B C`",
+         "`for step in A` (one checkpoint)"),
     Rule(r"(--seconds )([\d.]+)", r"\g<1>0.2", "`--seconds S`", "`--seconds 0.2`"),
     Rule(r"(--rounds )(\d+)", r"\g<1>1", "`--rounds N`", "`--rounds 1`"),
     Rule(r"(--repeats )(\d+)", r"\g<1>2", "`--repeats N`", "`--repeats 2`"),
