@@ -23,7 +23,9 @@ def main(path: str) -> None:
     n_e = len(next(iter(p.values())))
     pe = [sum(p[k][e] for k in names) / len(names) for e in range(n_e)]
     mi = sum(p[k][e] / len(names) * math.log(p[k][e] / pe[e]) for k in names for e in range(n_e) if p[k][e] > 0)
+    h = -sum(w * math.log(w) for w in pe if w > 0)
     print(f"I(K, E) from scenario-level mean weights: {mi:.3f} nats (max ln {len(names)} = {math.log(len(names)):.3f})")
+    print(f"H(E), entropy of the mean weights over all scenarios: {h:.3f} nats (max ln {n_e} = {math.log(n_e):.3f})")
     print("| scenario | most specific expert | weight there | largest weight elsewhere | ratio |")
     print("|---|---|---|---|---|")
     for k in names:

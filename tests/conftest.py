@@ -29,3 +29,10 @@ def shipped_checkpoint() -> Path:
     return REPO / "checkpoints" / "kdp_small"
 
 
+
+
+def pytest_collection_modifyitems(config, items):
+    """The documented commands first: they are the longest module, and they run in one process (in
+    order, in one workspace), so with ``-n auto --dist loadfile`` the other modules fill the other
+    workers around them instead of leaving that module to run alone at the end."""
+    items.sort(key=lambda item: item.path.name != "test_docs_commands.py")

@@ -26,7 +26,7 @@ from kdp_lerobot.env.registration import MAX_STEPS_VAR
 REPO = dc.REPO
 VENV = Path(sys.executable).parent.parent
 HANG_GUARD_S = 600  # a guard against hangs only, not a timing assertion
-README_TEST_COMMAND = "bash scripts/setup_venv.sh && .venv/bin/python -m pytest -q"
+README_TEST_COMMAND = "bash scripts/setup_venv.sh && .venv/bin/python -m pytest -q -n auto --dist loadfile"
 SETUP = "bash scripts/setup_venv.sh"
 COMMANDS = dc.ordered_commands()
 
