@@ -85,7 +85,7 @@ RULES: tuple[Rule, ...] = (
     Rule(r"(for seed in )(\d+)(?: \d+)+", r"\g<1>\g<2>", "a loop over training seeds `for seed in A B C`",
          "`for seed in A` (one seed)"),
     Rule(r"(for run in )([^\s;]+)(?: [^\s;]+)+", r"\g<1>\g<2>", "a loop over trained runs `for run in A B C`",
-         "`for run in A` (one run: the others differ only in the folder they read)"),
+         "`for run in A` (one run: the others differ only in the folder they read; no later command may read their outputs)"),
     Rule(r"(for step in )([^\s;]+)(?: [^\s;]+)+", r"\g<1>\g<2>", "a loop over checkpoints `for step in A B C`",
          "`for step in A` (one checkpoint)"),
     Rule(r"(--seconds )([\d.]+)", r"\g<1>0.2", "`--seconds S`", "`--seconds 0.2`"),
