@@ -110,9 +110,7 @@ class SparseMoE(nn.Module):
     def route(self, x2d: Tensor) -> RouterOutput:
         """Token routing of rows x2d [R, d] (``"token"``)."""
         # Softmax in float32: the balance and MI losses take logs of (averages of) these.
-        if self.detach_input:
-            x2d = x2d.detach()
-        return self._topk(self.router(x2d).float().softmax(dim=-1))
+        return self._topk(self.logits(x2d).float().softmax(dim=-1))
 
     def _topk(self, probs: Tensor) -> RouterOutput:
         topk_weight, topk_idx = probs.topk(self.top_k, dim=-1)
