@@ -122,6 +122,8 @@ def test_config_defaults_and_presets():
         ({"horizon": 4, "n_action_steps": 5}, r"horizon \(4\) must be >= n_action_steps \(5\)"),
         ({"horizon": 8, "n_action_steps": 8}, r"n_action_steps \(8\) must be <= horizon - n_obs_steps \+ 1 \(7\)"),
         ({"n_obs_steps": 0}, r"n_obs_steps must be >= 1"),
+        ({"obs_stride": 0}, r"obs_stride must be an integer >= 1. Got 0"),
+        ({"obs_stride": 2.5}, r"obs_stride must be an integer >= 1. Got 2.5"),
         ({"noise_scheduler_type": "EULER"}, r"noise_scheduler_type must be one of \['DDPM', 'DDIM'\]"),
         ({"prediction_type": "v_prediction"}, r"prediction_type must be one of \['epsilon', 'sample'\]"),
         ({"num_inference_steps": 101}, r"num_inference_steps must be None or between 1 and num_train_timesteps \(100\)"),
@@ -184,6 +186,36 @@ def test_masked_state_indices_hide_those_features_in_training_and_inference():
             actions.append(policy.model.generate_actions(obs, generator=torch.Generator().manual_seed(2)))
         assert torch.equal(actions[0], actions[1]) is same
         policy.train()
+
+
+def test_obs_stride_inference_sees_the_frames_training_sees():
+    """With obs_stride s the select_action queue gives the denoiser the frames t - s*(n-1), ..., t, the
+    same window (clamped at the episode's first frame) that training draws through
+    observation_delta_indices."""
+    from kdp_lerobot.training.inmemory import WindowSampler
+
+    cfg = make_config(n_obs_steps=3, obs_stride=2, num_inference_steps=2, noise_scheduler_type="DDIM")
+    assert cfg.observation_delta_indices == [-4, -2, 0] and cfg.observation_window == 5
+    assert cfg.action_delta_indices == list(range(-2, 6))  # the action sequence does not stride
+    policy = KDPPolicy(cfg).eval()
+    seen = []
+    generate = policy.model.generate_actions
+    policy.model.generate_actions = lambda batch, **kw: (seen.append(batch["observation.state"][0, :, 0].clone()),
+                                                         generate(batch, **kw))[1]
+    frames = 7
+    states = torch.arange(frames, dtype=torch.float32)[:, None].expand(frames, STATE_DIM).contiguous()
+    lidar = torch.zeros(frames, ENV_DIM)
+    policy.reset()
+    for t in range(frames):
+        policy.select_action({"observation.state": states[t:t + 1], "observation.environment_state": lidar[t:t + 1]})
+    columns = {"observation.state": states, "observation.environment_state": lidar,
+               "action": torch.zeros(frames, ACTION_DIM), "episode_index": torch.zeros(frames, dtype=torch.long)}
+    sampler = WindowSampler(columns, columns["episode_index"].numpy(), cfg.observation_delta_indices,
+                            cfg.action_delta_indices)
+    windows, _ = sampler._window(torch.arange(frames), sampler.obs_deltas)
+    expected = states[windows][:, :, 0]
+    assert torch.equal(torch.stack(seen), expected)
+    assert expected[6].tolist() == [2.0, 4.0, 6.0] and expected[1].tolist() == [0.0, 0.0, 1.0]
 
 
 # -------------------------------------------------------------------------------------------------

@@ -56,6 +56,13 @@ class KDPConfig(PreTrainedConfig):
     #: 2 (diffusion_policy's default) gives the denoiser one step of history, from which it can read
     #: velocities and yaw rates of the surrounding traffic in the LiDAR that one frame cannot show.
     n_obs_steps: int = 2
+    #: Frames between consecutive observation steps (the env decides at 10 Hz, so 1 is 0.1 s). 1 (the
+    #: default) is diffusion_policy's consecutive history; 5 shows the policy the scene 0.5 s ago, in
+    #: which a crossing car at 10 m/s has moved 5 m rather than the 1 m that is about one LiDAR ray's
+    #: width at 30 m. The memory tokens and the cost of a decision do not change; the policy keeps
+    #: ``(n_obs_steps - 1) * obs_stride + 1`` frames and reads every ``obs_stride``-th. The action
+    #: sequence is unchanged (it starts ``n_obs_steps - 1`` frames back).
+    obs_stride: int = 1
     #: Length of the predicted action sequence (paper: H = 8). It starts at the oldest observation
     #: step, as in LeRobot's diffusion policy; the executed actions start at index ``n_obs_steps - 1``.
     horizon: int = 8
@@ -200,6 +207,8 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(f"n_emb ({self.n_emb}) must be divisible by n_head ({self.n_head}).")
         if self.n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1. Got {self.n_obs_steps}.")
+        if isinstance(self.obs_stride, bool) or not isinstance(self.obs_stride, int) or self.obs_stride < 1:
+            raise ValueError(f"obs_stride must be an integer >= 1. Got {self.obs_stride!r}.")
         masked = list(self.masked_state_indices)
         if any(not isinstance(i, int) or isinstance(i, bool) or i < 0 for i in masked) or len(set(masked)) != len(masked):
             raise ValueError(f"masked_state_indices must be distinct integers >= 0. Got {self.masked_state_indices!r}.")
@@ -401,7 +410,12 @@ class KDPConfig(PreTrainedConfig):
 
     @property
     def observation_delta_indices(self) -> list:
-        return list(range(1 - self.n_obs_steps, 1))
+        return [i * self.obs_stride for i in range(1 - self.n_obs_steps, 1)]
+
+    @property
+    def observation_window(self) -> int:
+        """Frames of observation history the policy keeps at inference (its queue length)."""
+        return (self.n_obs_steps - 1) * self.obs_stride + 1
 
     @property
     def action_delta_indices(self) -> list:

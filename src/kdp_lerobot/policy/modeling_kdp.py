@@ -239,7 +239,7 @@ class KDPPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         """Clear the observation and action queues; call on ``env.reset()``."""
-        self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in self.model.obs_keys}
+        self._queues = {key: deque(maxlen=self.config.observation_window) for key in self.model.obs_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
 
     # ---------------------------------------------------------------------------------------------
@@ -256,7 +256,9 @@ class KDPPolicy(PreTrainedPolicy):
         ``select_action`` filled them, else the batch itself ([B, n_obs, dim] or [B, dim]).
         ``generator``: the sampler's randomness, one for the batch or one per sample."""
         if any(len(self._queues[k]) > 0 for k in self.model.obs_keys):
-            obs_batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in self.model.obs_keys}
+            # Every obs_stride-th frame, ending at the current one: the dataset's observation_delta_indices.
+            stride = self.config.obs_stride
+            obs_batch = {k: torch.stack(list(self._queues[k])[::stride], dim=1) for k in self.model.obs_keys}
         else:
             obs_batch = {}
             for k in self.model.obs_keys:
