@@ -29,10 +29,12 @@ def shipped_checkpoint() -> Path:
     return REPO / "checkpoints" / "kdp_small"
 
 
-
-
 def pytest_collection_modifyitems(config, items):
-    """The documented commands first: they are the longest module, and they run in one process (in
-    order, in one workspace), so with ``-n auto --dist loadfile`` the other modules fill the other
-    workers around them instead of leaving that module to run alone at the end."""
+    """Scheduling for ``-n auto --dist loadgroup``: each module is one group (a worker runs a module
+    whole, so its module fixtures are built once), except the documented commands, whose shards are
+    groups of their own (one workspace each, tests/test_docs_commands.py). Those come first: they
+    are the longest groups, so the other modules fill the workers around them."""
+    for item in items:
+        if not any(item.iter_markers("xdist_group")):
+            item.add_marker(pytest.mark.xdist_group(item.path.name))
     items.sort(key=lambda item: item.path.name != "test_docs_commands.py")

@@ -16,6 +16,7 @@ its paths are the ones a user copies.
 from __future__ import annotations
 
 import re
+import shlex
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -241,3 +242,134 @@ def phase(cmd: DocCommand) -> int:
 def ordered_commands() -> list[DocCommand]:
     cmds = all_commands()
     return sorted(cmds, key=phase)  # stable: doc order within a phase
+
+
+# -------------------------------------------------------------------------------------------------
+# What a command writes and reads, so the commands can run in several workspaces at once.
+# -------------------------------------------------------------------------------------------------
+#: Flags whose value is a folder or file the command writes.
+WRITE_FLAGS = ("--root", "--output-dir", "--output_dir", "--out")
+#: Where commands write and read (relative to the repository root).
+_PATH = re.compile(r"(?<![\w/.-])((?:outputs|docs|datasets)/[^\s'\";|&)]*)")
+
+
+def runnable_text(cmd: DocCommand) -> str:
+    """The text the test runs: the shrunk command, with ``<this folder>`` of a snippet filled in."""
+    if cmd.kind == "python":
+        return cmd.text.replace("<this folder>", str(Path(cmd.source.split(":")[0]).parent))
+    return cmd.shrunk
+
+
+_LOOP = re.compile(r"\bfor (\w+) in ([^;\n]*?);? *(?:\n|\bdo\b)")
+
+
+def _unrolled(text: str) -> list[str]:
+    """The text once per combination of its ``for VAR in ...`` loop values, with ``$VAR`` and
+    ``${VAR}`` filled in (so ``outputs/train/$run`` names the folders the loop reads)."""
+    variants = [text]
+    for var, items in _LOOP.findall(text):
+        pattern = re.compile(r"\$(?:\{%s\}|%s\b)" % (var, var))
+        variants = [pattern.sub(item, v) for v in variants for item in items.split()]
+    return variants
+
+
+def writes(cmd: DocCommand) -> set[str]:
+    """The paths a command writes: its output flags' values, ``cp``'s target, and ``lerobot-eval``'s
+    default output folder."""
+    if cmd.kind != "shell":
+        return set()
+    out: set[str] = set()
+    lines = [line for text in _unrolled(runnable_text(cmd)) for line in re.split(r"\n|;|&&|\bdo\b", text)]
+    for line in lines:
+        words = shlex.split(line)
+        if not words:
+            continue
+        for i, w in enumerate(words):
+            flag, eq, value = w.partition("=")
+            if flag in WRITE_FLAGS and eq:
+                out.add(value)
+            elif w in WRITE_FLAGS and i + 1 < len(words):
+                out.add(words[i + 1])
+        program = words[0].rsplit("/", 1)[-1]
+        if program == "cp":
+            out.add(words[-1])
+        if program == "lerobot-eval" and not any(w.startswith("--output_dir") for w in words):
+            out.add("outputs/eval")
+    return out
+
+
+def reads(cmd: DocCommand) -> set[str]:
+    """Every other path of the repository's layout that the command names."""
+    return {p for text in _unrolled(runnable_text(cmd)) for p in _PATH.findall(text)} - writes(cmd)
+
+
+def _stem(path: str) -> tuple[str, bool]:
+    """The path up to its first shell variable or glob, and whether it was cut there."""
+    m = re.search(r"[$*?\[{]", path)
+    return (path[: m.start()], True) if m else (path.rstrip("/"), False)
+
+
+def overlaps(a: str, b: str) -> bool:
+    """Whether two paths (either may hold ``$var`` or a glob) can name the same file or folder,
+    one inside the other. Conservative: a false "yes" only costs a command run twice."""
+    (sa, cut_a), (sb, cut_b) = _stem(a), _stem(b)
+    short, long_, cut = (sa, sb, cut_a) if len(sa) <= len(sb) else (sb, sa, cut_b)
+    if cut:
+        return long_.startswith(short)
+    return long_ == short or long_.startswith(short + "/")
+
+
+def prerequisites(cmds: list[DocCommand]) -> list[set[int]]:
+    """For each command (in run order), the indices of every earlier command it needs: those that
+    write a path it reads, and, transitively, what they need. A set-up needs the set-ups before it:
+    they install into the one venv, so they must never run at once."""
+    needs: list[set[int]] = []
+    written = [writes(c) for c in cmds]
+    setups = [phase(c) == 0 for c in cmds]
+    for j, cmd in enumerate(cmds):
+        direct = {i for i in range(j) if any(overlaps(w, r) for w in written[i] for r in reads(cmd))}
+        if setups[j]:
+            direct |= {i for i in range(j) if setups[i]}
+        needs.append(set().union(direct, *(needs[i] for i in direct)))
+    return needs
+
+
+#: Rough seconds a shrunk command takes on one core, for balancing the shards (from
+#: ``pytest tests/test_docs_commands.py --durations=0``): most of it is starting Python and
+#: importing LeRobot, so programs differ little; the tools that only read JSON take about a second.
+COST_S = {"kdp-record": 15, "kdp-train": 12, "lerobot-train": 17, "lerobot-eval": 30, "kdp-benchmark": 15,
+          "kdp-analyze": 15, "kdp-demo": 27, "cp": 1, "results_table.py": 1, "seed_summary.py": 1,
+          "routing_mi.py": 1, "train_log_summary.py": 1, "bench_policy.py": 25}
+DEFAULT_COST_S = 12
+
+
+def cost(cmd: DocCommand) -> float:
+    if cmd.kind != "shell":
+        return DEFAULT_COST_S
+    text = re.sub(r"^bash scripts/setup_venv\.sh && ", "", cmd.text)
+    text = re.sub(r"^(for [^\n]*?\bdo\b\s*)+", "", text).strip()  # a loop: its body
+    words = text.split()
+    program = words[0].rsplit("/", 1)[-1]
+    if program.startswith("python") and len(words) > 1:
+        program = words[1].rsplit("/", 1)[-1]
+    return COST_S.get(program, DEFAULT_COST_S)
+
+
+def shards(cmds: list[DocCommand], n: int) -> list[list[int]]:
+    """Split the commands (in run order) into ``n`` lists of indices that can run in separate
+    workspaces: each list holds everything its commands need, in run order, so a prerequisite can be
+    in several lists. Greedy balancing: the costliest remaining command (with what it needs) goes to
+    the list where it adds the least time."""
+    needs = prerequisites(cmds)
+    costs = [cost(c) for c in cmds]
+    closure = [needs[j] | {j} for j in range(len(cmds))]
+    members: list[set[int]] = [set() for _ in range(max(1, n))]
+    load = [0.0] * len(members)
+    for j in sorted(range(len(cmds)), key=lambda j: -sum(costs[i] for i in closure[j])):
+        if any(j in m for m in members):
+            continue
+        added = [sum(costs[i] for i in closure[j] - m) for m in members]
+        k = min(range(len(members)), key=lambda k: (load[k] + added[k], k))
+        members[k] |= closure[j]
+        load[k] += added[k]
+    return [sorted(m) for m in members if m]

@@ -1,15 +1,20 @@
 """Every command in the README, recipes/ and docs/ runs, as written but for its sizes.
 
 The commands come from the Markdown itself (:mod:`doc_commands`), so a doc cannot drift from the
-code: rename a flag and the test of the doc that still shows the old one fails. They run in one
-scratch copy of the repository's layout, in order (set-up, recording, training, then the commands
-that read what those wrote), each through the real console script, with the size rewrites of
+code: rename a flag and the test of the doc that still shows the old one fails. They run in scratch
+copies of the repository's layout, in order (set-up, recording, training, then the commands that
+read what those wrote), each through the real console script, with the size rewrites of
 docs/testing.md. A successful command must also print no traceback.
+
+Under pytest-xdist the commands are split into one shard per worker (:func:`doc_commands.shards`),
+each in its own workspace with every command it needs before it (a recording that two shards read
+runs in both), and each shard is one ``xdist_group``, so ``--dist loadgroup`` keeps it on one worker.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import shutil
 import subprocess
@@ -26,26 +31,36 @@ from kdp_lerobot.env.registration import MAX_STEPS_VAR
 REPO = dc.REPO
 VENV = Path(sys.executable).parent.parent
 HANG_GUARD_S = 600  # a guard against hangs only, not a timing assertion
-README_TEST_COMMAND = "bash scripts/setup_venv.sh && .venv/bin/python -m pytest -q -n auto --dist loadfile"
+README_TEST_COMMAND = "bash scripts/setup_venv.sh && .venv/bin/python -m pytest -q -n auto --dist loadgroup"
 SETUP = "bash scripts/setup_venv.sh"
 COMMANDS = dc.ordered_commands()
-
-
-def _id(cmd: dc.DocCommand) -> str:
-    return cmd.source
+#: One shard per xdist worker (all commands in one shard without xdist).
+SHARDS = dc.shards(COMMANDS, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+RUNS = [
+    pytest.param(COMMANDS[i], k, id=f"{k}:{COMMANDS[i].source}", marks=pytest.mark.xdist_group(f"docs-commands-{k}"))
+    for k, shard in enumerate(SHARDS) for i in shard
+]
 
 
 @pytest.fixture(scope="module")
-def workspace(tmp_path_factory) -> Path:
-    """The repository's layout, where the commands may write: docs/, datasets/ and scripts/ are
-    copies (commands write figures and results there); the venv, tests and checkpoints are links."""
-    ws = tmp_path_factory.mktemp("docs_workspace")
-    for name in ("docs", "datasets", "scripts"):
-        shutil.copytree(REPO / name, ws / name)
-    for name in ("checkpoints", "tests", "pyproject.toml"):
-        (ws / name).symlink_to(REPO / name)
-    (ws / ".venv").symlink_to(VENV)
-    return ws
+def workspaces(tmp_path_factory) -> dict[int, Path]:
+    return {}
+
+
+@pytest.fixture
+def workspace(workspaces, shard: int, tmp_path_factory) -> Path:
+    """The repository's layout for one shard, where its commands may write: docs/, datasets/ and
+    scripts/ are copies (commands write figures and results there); the venv, tests and
+    checkpoints are links."""
+    if shard not in workspaces:
+        ws = tmp_path_factory.mktemp(f"docs_workspace_{shard}")
+        for name in ("docs", "datasets", "scripts"):
+            shutil.copytree(REPO / name, ws / name)
+        for name in ("checkpoints", "tests", "pyproject.toml"):
+            (ws / name).symlink_to(REPO / name)
+        (ws / ".venv").symlink_to(VENV)
+        workspaces[shard] = ws
+    return workspaces[shard]
 
 
 def _env(cmd: dc.DocCommand) -> dict[str, str]:
@@ -107,11 +122,9 @@ def _check_outputs(text: str, ws: Path, started: float) -> None:
         assert all(ep["steps"] <= dc.SHRUNK_EPISODE_STEPS for ep in result["episodes"])
 
 
-@pytest.mark.parametrize("cmd", COMMANDS, ids=_id)
-def test_documented_command_runs(cmd: dc.DocCommand, workspace: Path):
-    text = cmd.shrunk
-    if cmd.kind == "python":
-        text = text.replace("<this folder>", str(Path(cmd.source.split(":")[0]).parent))
+@pytest.mark.parametrize(("cmd", "shard"), RUNS)
+def test_documented_command_runs(cmd: dc.DocCommand, shard: int, workspace: Path):
+    text = dc.runnable_text(cmd)
     if cmd.kind == "shell" and text.startswith(SETUP):
         # The set-up installs the project into the venv: it runs in the repository, never in the
         # scratch copy (an editable install there would point the venv at a folder that goes away).
@@ -188,3 +201,33 @@ def test_shrinking_rules():
     loop = "for s in 005000 010000; do\n  echo $s\ndone"
     [(_, got)] = dc._shell_commands(list(enumerate(loop.splitlines(), 1)))
     assert dc.shrink(got) == "for s in 000001 000002; do\necho $s\ndone"
+
+
+def test_shards_hold_what_their_commands_read():
+    """Every command runs in exactly the shards that need it: each shard holds, before each of its
+    commands, every earlier command that writes a path it reads, and every command is in a shard."""
+    needs = dc.prerequisites(COMMANDS)
+    for n in (1, 2, 3):
+        shards = dc.shards(COMMANDS, n)
+        assert set().union(*map(set, shards)) == set(range(len(COMMANDS)))
+        for shard in shards:
+            assert shard == sorted(shard) and all(needs[j] <= set(shard) for j in shard)
+    assert dc.shards(COMMANDS, 1) == [list(range(len(COMMANDS)))]
+
+
+def test_command_paths_and_prerequisites():
+    cmd = dc.DocCommand("x.md:1", "shell", "for run in a b; do .venv/bin/kdp-benchmark --policy "
+                        "outputs/train/$run/checkpoints/last --out outputs/bench/${run}_x; done")
+    assert dc.writes(cmd) == {"outputs/bench/a_x"}  # the shrunk loop runs its first item only
+    assert dc.reads(cmd) == {"outputs/train/a/checkpoints/last"}
+    assert dc.overlaps("outputs/train/a", "outputs/train/a/checkpoints/last")
+    assert not dc.overlaps("outputs/train/a", "outputs/train/ab")
+    assert dc.overlaps("outputs/bench/r1_s*", "outputs/bench/r1_s$seed")
+    record = dc.DocCommand("x.md:2", "shell", ".venv/bin/kdp-record --root outputs/d --repo-id local/d")
+    train = dc.DocCommand("x.md:3", "shell", ".venv/bin/kdp-train --dataset-root outputs/d --output-dir outputs/t")
+    other = dc.DocCommand("x.md:4", "shell", ".venv/bin/kdp-benchmark --policy expert --out outputs/e")
+    copy = dc.DocCommand("x.md:5", "shell", "cp outputs/e/results.json docs/results/e.json")
+    table = dc.DocCommand("x.md:6", "shell", ".venv/bin/python scripts/results_table.py docs/results/e.json outputs/t")
+    assert dc.prerequisites([record, train, other, copy, table]) == [set(), {0}, set(), {2}, {0, 1, 2, 3}]
+    setups = [dc.DocCommand(f"x.md:{i}", "shell", f"bash scripts/setup_venv.sh && .venv/bin/kdp-{i}") for i in (1, 2)]
+    assert dc.prerequisites(setups) == [set(), {0}], "set-ups install into one venv: never at once"

@@ -70,6 +70,8 @@ VARIANTS = [
     {"horizon": 6},
     {"router_input": "scene"},  # routing designs: tests/test_routing_designs.py has more
     {"router_input": "token+scene", "n_experts": 4, "top_k": 1},
+    {"lidar_encoder": "ring"},  # the encoder runs in torch once per decision; the kernel reads its tokens
+    {"lidar_encoder": "ring", "use_moe": False, "ring_channels": (4, 8)},
 ]
 
 

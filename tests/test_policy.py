@@ -123,6 +123,8 @@ def test_config_defaults_and_presets():
         ({"horizon": 8, "n_action_steps": 8}, r"n_action_steps \(8\) must be <= horizon - n_obs_steps \+ 1 \(7\)"),
         ({"n_obs_steps": 0}, r"n_obs_steps must be >= 1"),
         ({"obs_stride": 0}, r"obs_stride must be an integer >= 1. Got 0"),
+        ({"lidar_encoder": "cnn"}, r"lidar_encoder must be one of \['linear', 'ring'\]"),
+        ({"lidar_encoder": "ring", "ring_channels": (16,)}, r"ring_channels must be two positive integers"),
         ({"obs_stride": 2.5}, r"obs_stride must be an integer >= 1. Got 2.5"),
         ({"noise_scheduler_type": "EULER"}, r"noise_scheduler_type must be one of \['DDPM', 'DDIM'\]"),
         ({"prediction_type": "v_prediction"}, r"prediction_type must be one of \['epsilon', 'sample'\]"),
@@ -216,6 +218,52 @@ def test_obs_stride_inference_sees_the_frames_training_sees():
     expected = states[windows][:, :, 0]
     assert torch.equal(torch.stack(seen), expected)
     assert expected[6].tolist() == [2.0, 4.0, 6.0] and expected[1].tolist() == [0.0, 0.0, 1.0]
+
+
+def test_ring_encoder_follows_the_lidar_around_the_car():
+    """Turning the scene by 4 rays (the two convolutions' total stride) turns the ring encoder's
+    feature map by one position, seam included: the features of an object do not depend on its
+    bearing, and a car behind the ego (rays 238, 239, 0, 1) is one object, not two halves."""
+    from kdp_lerobot.policy.denoiser import RingEncoder
+
+    torch.manual_seed(0)
+    enc = RingEncoder(ENV_DIM, 32, (4, 8))
+    rays = torch.rand(3, ENV_DIM)
+    with torch.no_grad():
+        plain = enc.convs(rays[:, None])
+        turned = enc.convs(torch.roll(rays, 4, dims=-1)[:, None])
+        torch.testing.assert_close(turned, torch.roll(plain, 1, dims=-1))
+        assert enc(rays[None]).shape == (1, 3, 32)
+    with pytest.raises(ValueError, match="lidar_encoder='ring' needs an 'observation.environment_state'"):
+        KDPConfig(device="cpu", lidar_encoder="ring",
+                  input_features={"observation.state": PolicyFeature(FeatureType.STATE, (4,))},
+                  output_features=features()["output_features"]).validate_features()
+    odd = features()
+    odd["input_features"]["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (242,))
+    with pytest.raises(ValueError, match="ray count divisible by 4"):
+        KDPConfig(device="cpu", lidar_encoder="ring", **odd).validate_features()
+
+
+@pytest.mark.parametrize("lidar_encoder", ["linear", "ring"])
+def test_each_lidar_encoder_overfits_a_tiny_batch(lidar_encoder):
+    """Both encoders train (the ring's convolution weights get gradients and decay like matrices)."""
+    torch.manual_seed(0)
+    policy = KDPPolicy(make_config(lidar_encoder=lidar_encoder, p_drop_attn=0.0, use_moe=False))
+    batch = training_batch(policy.config, b=8)
+    groups = policy.get_optim_params()
+    if lidar_encoder == "ring":
+        conv_weights = {id(m.weight) for m in policy.modules() if isinstance(m, torch.nn.Conv1d)}
+        assert len(conv_weights) == 2 and conv_weights <= {id(p) for p in groups[0]["params"]}
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    losses = []
+    for step in range(60):
+        torch.manual_seed(step % 4)  # a few fixed noise draws, so the loss can fall
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert sum(losses[-5:]) / 5 < 0.5 * sum(losses[:5]) / 5, losses[::10]
 
 
 # -------------------------------------------------------------------------------------------------

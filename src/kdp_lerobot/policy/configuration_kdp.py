@@ -26,6 +26,8 @@ CUSTOM_PRESET = "custom"
 _ACTIVATIONS = ("silu", "gelu", "relu")
 #: What the MoE routers read (see :attr:`KDPConfig.router_input` and docs/policy.md "Routing designs").
 ROUTER_INPUTS = ("token", "scene", "token+scene", "task")
+#: How an observation step's LiDAR enters its memory token (see :attr:`KDPConfig.lidar_encoder`).
+LIDAR_ENCODERS = ("linear", "ring")
 
 
 @PreTrainedConfig.register_subclass("kdp")
@@ -74,6 +76,15 @@ class KDPConfig(PreTrainedConfig):
     #: (docs/environment.md): a policy that sees them can learn to keep braking because it was
     #: braking (the copycat problem of imitation with action history; docs/results.md).
     masked_state_indices: list[int] = field(default_factory=list)
+    #: How each observation step is embedded into its memory token. ``"linear"`` (the default,
+    #: diffusion_policy's): one linear map of state and LiDAR concatenated. ``"ring"``: the LiDAR
+    #: (``observation.environment_state``, rays in bearing order around the car) goes through two
+    #: circular 1-D convolutions first, so a car's outline gives the same features at every bearing
+    #: and the ring has no seam behind the car; a linear map of their feature map (which keeps the
+    #: bearing) plus one of the state make the token. Applies to KDP and Baseline-T alike.
+    lidar_encoder: str = "linear"
+    #: Channels of the two circular convolutions of ``lidar_encoder="ring"`` (each halves the rays).
+    ring_channels: tuple[int, int] = (16, 32)
 
     #: Per feature type normalization. STATE and ENV (the LiDAR) are both min-max scaled to [-1, 1]
     #: (LeRobot's diffusion config leaves ENV unnormalized; here it is normalized on purpose, so the
@@ -241,6 +252,11 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(
                 f"ffn_activation must be one of {list(_ACTIVATIONS)}. Got {self.ffn_activation!r}."
             )
+        if self.lidar_encoder not in LIDAR_ENCODERS:
+            raise ValueError(f"lidar_encoder must be one of {list(LIDAR_ENCODERS)}. Got {self.lidar_encoder!r}.")
+        self.ring_channels = tuple(self.ring_channels)
+        if len(self.ring_channels) != 2 or any(not isinstance(c, int) or c < 1 for c in self.ring_channels):
+            raise ValueError(f"ring_channels must be two positive integers. Got {self.ring_channels!r}.")
         if self.router_input not in ROUTER_INPUTS:
             raise ValueError(
                 f"router_input must be one of {list(ROUTER_INPUTS)}. Got {self.router_input!r}."
@@ -343,6 +359,13 @@ class KDPConfig(PreTrainedConfig):
             if outside:
                 raise ValueError(f"masked_state_indices {outside} are outside observation.state "
                                  f"({state.shape[0]} values).")
+        if self.lidar_encoder == "ring":
+            lidar = self.env_state_feature
+            if lidar is None:
+                raise ValueError("lidar_encoder='ring' needs an 'observation.environment_state' input (the LiDAR).")
+            if lidar.shape[0] % 4:
+                raise ValueError(f"lidar_encoder='ring' needs a ray count divisible by 4 (two stride-2 "
+                                 f"convolutions); observation.environment_state has {lidar.shape[0]}.")
 
     @property
     def observation_features(self) -> dict:

@@ -5,7 +5,8 @@ condition Transformer layers):
 
 * memory tokens: [diffusion time, obs step 1, ..., obs step n_obs]. The time token is the
   sinusoidal embedding of t; each observation step (state and LiDAR concatenated) is embedded by a
-  linear map; both get a learned position embedding and then go through a shared token-wise MLP
+  linear map (or, with ``lidar_encoder="ring"``, the LiDAR by circular convolutions and the state by
+  a linear map, summed); both get a learned position embedding and then go through a shared token-wise MLP
   (Linear -> Mish -> Linear). Because that MLP is token-wise, the time tokens and the observation
   tokens can be computed separately, which the inference path uses to encode an observation once per
   decision and all time tokens once per schedule.
@@ -64,6 +65,26 @@ class CrossAttention(nn.Module):
         return self.out(rearrange(y, "b h n e -> b n (h e)"))
 
 
+class RingEncoder(nn.Module):
+    """A LiDAR ring [..., R] -> [..., d]: two circular, stride-2 1-D convolutions (Mish), then a
+    linear map of the [C, R / 4] feature map. Circular padding because ray 0 and ray R - 1 are
+    neighbours; the final linear map keeps where around the car a feature is."""
+
+    def __init__(self, rays: int, d: int, channels: tuple[int, int]):
+        super().__init__()
+        c1, c2 = channels
+        self.convs = nn.Sequential(
+            nn.Conv1d(1, c1, 5, stride=2, padding=2, padding_mode="circular"), nn.Mish(),
+            nn.Conv1d(c1, c2, 5, stride=2, padding=2, padding_mode="circular"), nn.Mish(),
+        )
+        self.proj = nn.Linear(c2 * (rays // 4), d)
+
+    def forward(self, rays: Tensor) -> Tensor:
+        lead = rays.shape[:-1]
+        features = self.convs(rays.reshape(-1, 1, rays.shape[-1]))
+        return self.proj(features.flatten(1)).reshape(*lead, -1)
+
+
 class DecoderLayer(nn.Module):
     def __init__(self, config: KDPConfig):
         super().__init__()
@@ -103,7 +124,14 @@ class KDPDenoiser(nn.Module):
         self.n_memory = 1 + config.n_obs_steps
         # Memory (condition) tokens.
         self.time_emb = DiffusionSinusoidalPosEmb(d)
-        self.obs_emb = nn.Linear(obs_dim, d)
+        if config.lidar_encoder == "ring":
+            # The LiDAR is the last feature of the observation vector (state, then env).
+            self.n_rays = config.env_state_feature.shape[0]
+            self.obs_emb = nn.Linear(obs_dim - self.n_rays, d) if obs_dim > self.n_rays else None
+            self.lidar_emb = RingEncoder(self.n_rays, d, config.ring_channels)
+        else:
+            self.n_rays = 0
+            self.obs_emb = nn.Linear(obs_dim, d)
         self.cond_pos_emb = nn.Parameter(torch.zeros(1, self.n_memory, d))
         self.cond_encoder = nn.Sequential(nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d))
         # Action tokens.
@@ -136,7 +164,13 @@ class KDPDenoiser(nn.Module):
 
     def encode_obs(self, obs: Tensor) -> Tensor:
         """obs [B, n_obs, obs_dim] (normalized, state then env) -> observation memory tokens [B, n_obs, d]."""
-        tok = self.obs_emb(obs) + self.cond_pos_emb[:, 1:]
+        if self.n_rays:
+            tok = self.lidar_emb(obs[..., -self.n_rays:])
+            if self.obs_emb is not None:
+                tok = tok + self.obs_emb(obs[..., : -self.n_rays])
+        else:
+            tok = self.obs_emb(obs)
+        tok = tok + self.cond_pos_emb[:, 1:]
         return self.cond_encoder(self.drop(tok))
 
     @staticmethod

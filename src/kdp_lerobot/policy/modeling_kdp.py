@@ -231,7 +231,7 @@ class KDPPolicy(PreTrainedPolicy):
         decay, no_decay = [], []
         for module in self.model.modules():
             for name, param in module.named_parameters(recurse=False):
-                is_matrix = (isinstance(module, nn.Linear) and name == "weight") or (
+                is_matrix = (isinstance(module, (nn.Linear, nn.Conv1d)) and name == "weight") or (
                     isinstance(module, SparseMoE) and name in ("w1", "w2", "task_router")
                 )
                 (decay if is_matrix else no_decay).append(param)
