@@ -16,6 +16,7 @@ from kdp_lerobot import spec
 from kdp_lerobot.evaluation import markdown_table
 from kdp_lerobot.evaluation.benchmark import ExpertActor, benchmark
 from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
+from kdp_lerobot.expert import EXPERT_STYLES
 
 
 def main() -> None:
@@ -23,10 +24,12 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=150)
     p.add_argument("--seed", type=int, default=EVAL_SEED_BASE)
     p.add_argument("--scenarios", type=spec.scenarios_arg, default="all", help=spec.SCENARIOS_HELP)
+    p.add_argument("--style", choices=list(EXPERT_STYLES), default="default",
+                   help="the expert's driving style (kdp_lerobot.expert.EXPERT_STYLES)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     t0 = time.perf_counter()
-    result = benchmark(ExpertActor(), args.scenarios, args.episodes, args.seed)
+    result = benchmark(ExpertActor(args.style), args.scenarios, args.episodes, args.seed)
     summary = result["summary"]
     print(markdown_table(summary))
     fails = [(r["scenario"], r["seed"], "crash" if r["crashed"] else "off road" if r["out_of_road"] else "time limit")
@@ -36,7 +39,8 @@ def main() -> None:
           f"on {platform.processor() or platform.machine()}")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"summary": summary, "failures": fails, "episodes": result["episodes"]}, f, indent=1)
+            json.dump({"style": args.style, "summary": summary, "failures": fails, "episodes": result["episodes"]}, f,
+                      indent=1)
 
 
 if __name__ == "__main__":

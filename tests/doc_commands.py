@@ -281,7 +281,10 @@ def writes(cmd: DocCommand) -> set[str]:
     out: set[str] = set()
     lines = [line for text in _unrolled(runnable_text(cmd)) for line in re.split(r"\n|;|&&|\bdo\b", text)]
     for line in lines:
-        words = shlex.split(line)
+        try:
+            words = shlex.split(line)
+        except ValueError:  # a quote that the split above cut in two: words are enough here
+            words = line.split()
         if not words:
             continue
         for i, w in enumerate(words):

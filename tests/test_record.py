@@ -412,3 +412,38 @@ def test_dagger_overwrite_replaces_the_dataset(old_dataset, capsys):
     assert "replacing the old dataset" in out and "driver success rate" in out
     _assert_complete(root, 2)
     assert [p.name for p in root.parent.iterdir()] == [root.name]
+
+
+
+def test_expert_styles(tmp_path):
+    """The smooth style is IDM with a gentler a and b: its throttle never exceeds max_acc (IDM's
+    acceleration is at most a), where the default style's does; an unknown style names the choices
+    before anything is written, and the card says which style drove."""
+    import gymnasium as gym
+
+    from kdp_lerobot.dataset.card import card_text
+    from kdp_lerobot.expert import EXPERT_STYLES, RuleExpert, expert_config
+
+    assert expert_config("default") == expert_config() and set(EXPERT_STYLES) == {"default", "smooth"}
+    smooth = expert_config("smooth")
+    assert (smooth.max_acc, smooth.comfort_dec) == (1.0, 1.5)
+    env = gym.make(spec.env_id("InRamp"), max_episode_steps=SHORT)  # it starts below its desired speed
+    peaks = {}
+    for style in EXPERT_STYLES:
+        expert = RuleExpert(expert_config(style))
+        env.reset(seed=5)
+        throttle = []
+        for _ in range(SHORT):
+            action = expert.act(env)
+            throttle.append(float(action[1]))
+            if any(env.step(action)[2:4]):
+                break
+        peaks[style] = max(throttle)
+    env.close()
+    assert peaks["smooth"] <= smooth.max_acc / spec.MAX_THROTTLE_ACC + 1e-6 < peaks["default"], peaks
+    with pytest.raises(ValueError, match="unknown expert style 'fast'; choose one of default, smooth"):
+        rec.record(tmp_path / "never", expert_style="fast")
+    assert not (tmp_path / "never").exists()
+    card = card_text("local/x", rec.Summary(), seed=0, expert_style="smooth")
+    assert "Expert style: `smooth` (`max_acc` 1, `comfort_dec` 1.5; the other parameters as in `ExpertConfig`)" in card
+    assert "Expert style: `default`." in card_text("local/x", rec.Summary(), seed=0)

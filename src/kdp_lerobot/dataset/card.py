@@ -38,7 +38,12 @@ episodes are kept unless `--drop-failed`; the success rate in the table above is
 """
 
 
-def card_text(repo_id: str, summary, seed: int, noise: float = 0.0, dagger: dict | None = None) -> str:
+def card_text(repo_id: str, summary, seed: int, noise: float = 0.0, dagger: dict | None = None,
+              expert_style: str = "default") -> str:
+    from kdp_lerobot.expert import EXPERT_STYLES
+
+    changed = ", ".join(f"`{k}` {v:g}" for k, v in EXPERT_STYLES[expert_style].items())
+    style = f"`{expert_style}`" + (f" ({changed}; the other parameters as in `ExpertConfig`)" if changed else "")
     tasks = "\n".join(f"| {i} | {sc} | {spec.TASKS[sc]} |" for i, sc in enumerate(spec.SCENARIOS))
     return f"""---
 license: apache-2.0
@@ -63,7 +68,8 @@ dataset format v3.0, 10 frames per second (one frame per decision).
 
 ## Episodes
 
-Episode i of every scenario was recorded with env seed {seed} + i. Action noise (DART): {noise:g}
+Episode i of every scenario was recorded with env seed {seed} + i. Expert style: {style}.
+Action noise (DART): {noise:g}
 ({"the env executed the expert's action plus correlated noise of this standard deviation, `executed_action`; `action` is the expert's command" if noise > 0 else "a DAgger round: `executed_action` is the expert's or the policy's action, see below" if dagger else "`action` is exactly what the env executed"}).
 
 {summary.table()}
@@ -105,7 +111,7 @@ raw = datasets.load_dataset("parquet", data_dir="<this folder>/data", split="tra
 
 
 def write_card(root: str | Path, repo_id: str, summary, seed: int, noise: float = 0.0,
-               dagger: dict | None = None) -> Path:
+               dagger: dict | None = None, expert_style: str = "default") -> Path:
     path = Path(root) / "README.md"
-    path.write_text(card_text(repo_id, summary, seed, noise, dagger))
+    path.write_text(card_text(repo_id, summary, seed, noise, dagger, expert_style))
     return path

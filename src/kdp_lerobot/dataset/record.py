@@ -312,8 +312,12 @@ def record(
     noise_scheduler: str | None = None,
     num_inference_steps: int | None = None,
     device: str = "cpu",
+    expert_style: str = "default",
 ) -> Summary:
     """Record ``episodes`` expert episodes per scenario into a new dataset at ``root``.
+
+    ``expert_style`` names the rule expert's style (``kdp_lerobot.expert.EXPERT_STYLES``), the
+    driver of expert recordings and the labeler of DAgger rounds.
 
     Episode ``i`` of every scenario uses seed ``seed + i``. Returns the summary, whose ``outcome``
     says what was kept where. Ctrl-C or SIGTERM (from the main thread) and exceptions stop the run
@@ -333,8 +337,9 @@ def record(
 
     import kdp_lerobot  # noqa: F401  (registers the envs)
     from kdp_lerobot.dataset.card import write_card
-    from kdp_lerobot.expert import RuleExpert
+    from kdp_lerobot.expert import RuleExpert, expert_config
 
+    labeler = RuleExpert(expert_config(expert_style))  # an unknown style fails before anything is written
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not 0.0 <= noise <= 0.5:
@@ -394,7 +399,7 @@ def record(
                     # otherwise prints a long traceback before LeRobot falls back to PyAV anyway.
                     video_backend="pyav",
                 )
-            expert = RuleExpert()
+            expert = labeler
             bar = tqdm(total=episodes * len(scenarios), desc="recording", unit="ep", disable=not progress)
             for sc in scenarios:
                 for i in range(episodes):
@@ -445,7 +450,8 @@ def record(
                         summary.interrupted = True
                         summary.signum = guard.signum
                     _settle(summary, root, scratch, dataset is not None, stopped_cleanly,
-                            lambda path: write_card(path, repo_id, summary, seed=seed, noise=noise, dagger=dagger))
+                            lambda path: write_card(path, repo_id, summary, seed=seed, noise=noise, dagger=dagger,
+                                                         expert_style=expert_style))
                 finally:
                     if scratch is not None:  # the new recording if not swapped in, else the old dataset
                         shutil.rmtree(scratch, ignore_errors=True)
@@ -593,6 +599,8 @@ def _card_summary(src: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from kdp_lerobot.expert import EXPERT_STYLES  # the style names (light: no LeRobot, no torch)
+
     p = argparse.ArgumentParser(prog="kdp-record", description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--root", required=True, help="dataset directory to create (must not exist, unless --overwrite)")
@@ -614,6 +622,8 @@ def main(argv: list[str] | None = None) -> int:
                         "once finalized; if the run fails, is interrupted or keeps no episode, the old dataset "
                         "stays as it was")
     p.add_argument("--video", action="store_true", help=f"also record rendered frames as {IMAGE_KEY}")
+    p.add_argument("--expert-style", choices=list(EXPERT_STYLES), default="default",
+                   help="the rule expert's driving style, as driver and as labeler (docs/expert.md)")
     p.add_argument("--noise", type=float, default=0.0,
                    help="std of the correlated noise added to the executed action (DART); labels stay the expert's")
     p.add_argument("--policy", default=None,
@@ -652,7 +662,8 @@ def main(argv: list[str] | None = None) -> int:
                          args.overwrite, args.video, progress=not args.no_progress,
                          max_episode_steps=getattr(args, "max_episode_steps", None), noise=args.noise,
                          policy=args.policy, beta=args.beta, noise_scheduler=args.noise_scheduler,
-                         num_inference_steps=args.num_inference_steps, device=args.device)
+                         num_inference_steps=args.num_inference_steps, device=args.device,
+                         expert_style=args.expert_style)
     except (ValueError, FileExistsError) as err:
         print(f"kdp-record: error: {err}", file=sys.stderr)
         return 2

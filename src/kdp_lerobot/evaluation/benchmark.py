@@ -35,10 +35,10 @@ class ExpertActor:
     name = "expert"
     batched = False
 
-    def __init__(self):
-        from kdp_lerobot.expert import RuleExpert
+    def __init__(self, style: str = "default"):
+        from kdp_lerobot.expert import RuleExpert, expert_config
 
-        self.expert = RuleExpert()
+        self.expert = RuleExpert(expert_config(style))
 
     def reset(self, seeds: list[int] | None = None) -> None:
         """The expert is deterministic and keeps no state."""

@@ -34,6 +34,23 @@ class ExpertConfig:
     lookahead_gain: float = 0.6  # s, pure-pursuit look-ahead grows with speed
 
 
+#: Named driving styles (``kdp-record --expert-style``, ``scripts/bench_expert.py --style``): the
+#: ExpertConfig fields that differ from the defaults. ``smooth`` accelerates at up to 1.0 m/s^2 and
+#: plans its braking at 1.5 m/s^2 (IDM's a and b), which lowers the acceleration variance the
+#: paper reports as comfort; docs/expert.md has its closed-loop results.
+EXPERT_STYLES: dict[str, dict[str, float]] = {
+    "default": {},
+    "smooth": {"max_acc": 1.0, "comfort_dec": 1.5},
+}
+
+
+def expert_config(style: str = "default") -> ExpertConfig:
+    """The ExpertConfig of a named style; a ValueError names the styles for an unknown one."""
+    if style not in EXPERT_STYLES:
+        raise ValueError(f"unknown expert style {style!r}; choose one of {', '.join(EXPERT_STYLES)}")
+    return ExpertConfig(**EXPERT_STYLES[style])
+
+
 class RuleExpert:
     """``action = expert.act(env)`` for any kdp_lerobot env (wrapped or not)."""
 
