@@ -339,7 +339,7 @@ def record(
     from kdp_lerobot.dataset.card import write_card
     from kdp_lerobot.expert import RuleExpert, expert_config
 
-    labeler = RuleExpert(expert_config(expert_style))  # an unknown style fails before anything is written
+    expert = RuleExpert(expert_config(expert_style))  # an unknown style fails before anything is written
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not 0.0 <= noise <= 0.5:
@@ -399,7 +399,6 @@ def record(
                     # otherwise prints a long traceback before LeRobot falls back to PyAV anyway.
                     video_backend="pyav",
                 )
-            expert = labeler
             bar = tqdm(total=episodes * len(scenarios), desc="recording", unit="ep", disable=not progress)
             for sc in scenarios:
                 for i in range(episodes):
