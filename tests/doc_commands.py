@@ -273,6 +273,18 @@ def _unrolled(text: str) -> list[str]:
     return variants
 
 
+def flag_values(words: list[str], names: tuple[str, ...]) -> list[str]:
+    """The values of ``--name value`` and ``--name=value`` for any of ``names``, in order."""
+    values = []
+    for i, w in enumerate(words):
+        flag, eq, value = w.partition("=")
+        if flag in names and eq:
+            values.append(value)
+        elif w in names and i + 1 < len(words):
+            values.append(words[i + 1])
+    return values
+
+
 def writes(cmd: DocCommand) -> set[str]:
     """The paths a command writes: its output flags' values, ``cp``'s target, and ``lerobot-eval``'s
     default output folder."""
@@ -287,12 +299,7 @@ def writes(cmd: DocCommand) -> set[str]:
             words = line.split()
         if not words:
             continue
-        for i, w in enumerate(words):
-            flag, eq, value = w.partition("=")
-            if flag in WRITE_FLAGS and eq:
-                out.add(value)
-            elif w in WRITE_FLAGS and i + 1 < len(words):
-                out.add(words[i + 1])
+        out.update(flag_values(words, WRITE_FLAGS))
         program = words[0].rsplit("/", 1)[-1]
         if program == "cp":
             out.add(words[-1])
@@ -328,9 +335,10 @@ def prerequisites(cmds: list[DocCommand]) -> list[set[int]]:
     they install into the one venv, so they must never run at once."""
     needs: list[set[int]] = []
     written = [writes(c) for c in cmds]
+    read = [reads(c) for c in cmds]
     setups = [phase(c) == 0 for c in cmds]
-    for j, cmd in enumerate(cmds):
-        direct = {i for i in range(j) if any(overlaps(w, r) for w in written[i] for r in reads(cmd))}
+    for j in range(len(cmds)):
+        direct = {i for i in range(j) if any(overlaps(w, r) for w in written[i] for r in read[j])}
         if setups[j]:
             direct |= {i for i in range(j) if setups[i]}
         needs.append(set().union(direct, *(needs[i] for i in direct)))

@@ -80,13 +80,8 @@ def _run(text: str, cwd: Path, env: dict[str, str], kind: str = "shell") -> subp
 
 def _flag(text: str, name: str) -> str | None:
     """The value of ``--name value`` or ``--name=value`` in a command line."""
-    words = shlex.split(text.replace("\n", " "))
-    for i, w in enumerate(words):
-        if w == name and i + 1 < len(words):
-            return words[i + 1]
-        if w.startswith(name + "="):
-            return w.split("=", 1)[1]
-    return None
+    values = dc.flag_values(shlex.split(text.replace("\n", " ")), (name,))
+    return values[0] if values else None
 
 
 def _check_outputs(text: str, ws: Path, started: float) -> None:
