@@ -152,6 +152,11 @@ def test_merge_rounds_into_one_dataset(rounds, tmp_path, capsys):
                      "--merge", *map(str, sources[:2])]) == 0
     assert LeRobotDataset("local/merged", root=out).num_episodes == 2
     assert [p.name for p in tmp_path.iterdir()] == ["merged"]
+    # recording options mean nothing to a merge: refused by name rather than silently ignored
+    assert rec.main(["--root", str(tmp_path / "m3"), "--expert-style", "smooth", "--noise", "0.1",
+                     "--merge", *map(str, sources[:2])]) == 2
+    err = capsys.readouterr().err
+    assert "--expert-style, --noise only apply when recording" in err and not (tmp_path / "m3").exists()
     other = _dataset_without_expert_executed(tmp_path / "old_format")
     assert rec.main(["--root", str(tmp_path / "m2"), "--merge", str(sources[0]), str(other)]) == 2
     assert "expert_executed" in capsys.readouterr().err and not (tmp_path / "m2").exists()
