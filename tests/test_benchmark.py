@@ -125,6 +125,38 @@ def test_sampling_policy_episodes_do_not_depend_on_batching(shipped_checkpoint):
     assert [e["reward"] for e in other["episodes"]] != [e["reward"] for e in three["episodes"]]
 
 
+def test_policy_actor_passes_each_envs_task_string(shipped_checkpoint, tmp_path):
+    """The task routing design reads the task string at inference; kdp-benchmark (and kdp-analyze,
+    DAgger recording) pass each env's, as lerobot-eval does. Without it such a checkpoint failed."""
+    import shutil
+
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from kdp_lerobot.policy.modeling_kdp import KDPPolicy
+    from kdp_lerobot.spec import TASKS
+
+    cfg = PreTrainedConfig.from_pretrained(str(shipped_checkpoint))
+    cfg.router_input = "task"
+    cfg.__post_init__()
+    torch.manual_seed(0)  # random weights: only the plumbing is under test
+    KDPPolicy(cfg).save_pretrained(tmp_path)
+    for f in shipped_checkpoint.glob("policy_*"):  # the shipped processors (normalization stats)
+        shutil.copy(f, tmp_path)
+    actor = bm.load_policy_actor(str(tmp_path), "cpu", "DDIM", 3)
+    seen = []
+    select_action = actor.policy.select_action
+
+    def spy(batch, **kwargs):
+        seen.append(list(batch["task"]))
+        return select_action(batch, **kwargs)
+
+    actor.policy.select_action = spy
+    result = bm.benchmark(actor, ["InRamp", "Roundabout"], 2, batch_envs=2, progress=False, max_episode_steps=3)
+    assert set(result["summary"]) == {"InRamp", "Roundabout"}
+    assert seen[0] == [TASKS["InRamp"]] * 2 and seen[-1] == [TASKS["Roundabout"]] * 2
+
+
 def test_seed_summary_means_spread_and_pooled_interval():
     """scripts/seed_summary.py: mean and sample sd over seeds, and the pooled Wilson interval, by hand."""
     import importlib.util

@@ -118,6 +118,8 @@ class PolicyActor:
         batch = {
             "observation.state": torch.from_numpy(np.stack([o["agent_pos"] for o in obs_list])),
             "observation.environment_state": torch.from_numpy(np.stack([o["environment_state"] for o in obs_list])),
+            # the task strings, as lerobot-eval passes them (the task routing design needs them)
+            "task": [env.unwrapped.task_description for env in envs],
         }
         kwargs = {}
         if self.generators is not None:
