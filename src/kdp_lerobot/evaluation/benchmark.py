@@ -118,9 +118,12 @@ class PolicyActor:
         batch = {
             "observation.state": torch.from_numpy(np.stack([o["agent_pos"] for o in obs_list])),
             "observation.environment_state": torch.from_numpy(np.stack([o["environment_state"] for o in obs_list])),
-            # the task strings, as lerobot-eval passes them (the task routing design needs them)
-            "task": [env.unwrapped.task_description for env in envs],
         }
+        # the task strings, as lerobot-eval passes them (the task routing design needs them); callers
+        # that time the policy on stored observations pass no envs (None) and get no task
+        tasks = [getattr(getattr(env, "unwrapped", None), "task_description", None) for env in envs]
+        if all(isinstance(t, str) for t in tasks):
+            batch["task"] = tasks
         kwargs = {}
         if self.generators is not None:
             if len(self.generators) != len(obs_list):
