@@ -646,23 +646,24 @@ def main(argv: list[str] | None = None) -> int:
                 "while an episode is being saved or the dataset finalized, the signal waits until that is done.")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    if args.policy is None:
-        dagger_only = [flag for flag, on in (("--drop-failed", args.drop_failed), ("--beta", args.beta != 0.0),
-                       ("--noise-scheduler", args.noise_scheduler), ("--num-inference-steps", args.num_inference_steps))
-                       if on]
-        if dagger_only and args.merge is None:  # with --merge, the check below names every recording flag
-            print(f"kdp-record: error: {', '.join(dagger_only)} only apply with --policy", file=sys.stderr)
-            return 2
     if args.merge is not None:
         # a merge copies finished episodes: a recording option given with it would be silently ignored
         defaults = vars(p.parse_args(["--root", os.fspath(args.root)]))  # type-converted, as parsed
-        recording_only = [flag for flag, dest in _RECORDING_FLAGS
+        dests = {flag: flag[2:].replace("-", "_") for flag in _RECORDING_FLAGS}
+        recording_only = [flag for flag, dest in dests.items()
                           if hasattr(args, dest) and getattr(args, dest) != defaults.get(dest)]
         if recording_only:
             print(f"kdp-record: error: {', '.join(recording_only)} only apply when recording, not with --merge "
                   "(a merge copies finished episodes as they are)", file=sys.stderr)
             return 2
         return _main_merge(args)
+    if args.policy is None:
+        dagger_only = [flag for flag, on in (("--drop-failed", args.drop_failed), ("--beta", args.beta != 0.0),
+                       ("--noise-scheduler", args.noise_scheduler), ("--num-inference-steps", args.num_inference_steps))
+                       if on]
+        if dagger_only:
+            print(f"kdp-record: error: {', '.join(dagger_only)} only apply with --policy", file=sys.stderr)
+            return 2
     keep_failed = False if args.drop_failed else args.keep_failed
     try:
         summary = record(args.root, args.repo_id, args.scenarios, args.episodes, args.seed, keep_failed,
@@ -693,13 +694,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-# (flag, argparse dest) of the options that only mean something while episodes are being recorded
-_RECORDING_FLAGS = (("--scenarios", "scenarios"), ("--episodes", "episodes"), ("--seed", "seed"),
-                    ("--keep-failed", "keep_failed"), ("--drop-failed", "drop_failed"),
-                    ("--max-episode-steps", "max_episode_steps"), ("--video", "video"),
-                    ("--expert-style", "expert_style"), ("--noise", "noise"), ("--policy", "policy"),
-                    ("--beta", "beta"), ("--noise-scheduler", "noise_scheduler"),
-                    ("--num-inference-steps", "num_inference_steps"), ("--device", "device"))
+# the options that only mean something while episodes are being recorded (argparse dest: the name
+# without "--", dashes as underscores)
+_RECORDING_FLAGS = ("--scenarios", "--episodes", "--seed", "--keep-failed", "--drop-failed", "--max-episode-steps",
+                    "--video", "--expert-style", "--noise", "--policy", "--beta", "--noise-scheduler",
+                    "--num-inference-steps", "--device")
 
 
 def _main_merge(args) -> int:
