@@ -240,8 +240,24 @@ def phase(cmd: DocCommand) -> int:
 
 
 def ordered_commands() -> list[DocCommand]:
-    cmds = all_commands()
-    return sorted(cmds, key=phase)  # stable: doc order within a phase
+    """The commands in :func:`phase` order (doc order within a phase), except that a command that
+    reads what a later phase writes runs after it (a DAgger recording that drives with a checkpoint
+    the docs train, and everything that reads that recording)."""
+    cmds = sorted(all_commands(), key=phase)  # stable: doc order within a phase
+    written = [writes(c) for c in cmds]
+    read = [reads(c) for c in cmds]
+    phases = [phase(c) for c in cmds]
+    # Who writes what j reads, among the commands before j and those of a later phase (a command
+    # later in the same phase that writes the same path overwrites it and is no prerequisite).
+    deps = [{i for i in range(len(cmds)) if i != j and (i < j or phases[i] > phases[j])
+             and feeds(written[i], read[j])} for j in range(len(cmds))]
+    order: list[int] = []
+    left = list(range(len(cmds)))
+    while left:
+        ready = next((j for j in left if deps[j] <= set(order)), left[0])  # left[0]: a cycle, keep doc order
+        order.append(ready)
+        left.remove(ready)
+    return [cmds[j] for j in order]
 
 
 # -------------------------------------------------------------------------------------------------
@@ -329,6 +345,11 @@ def overlaps(a: str, b: str) -> bool:
     return long_ == short or long_.startswith(short + "/")
 
 
+def feeds(written: set[str], read: set[str]) -> bool:
+    """Whether a command that writes ``written`` may write something of ``read``."""
+    return any(overlaps(w, r) for w in written for r in read)
+
+
 def prerequisites(cmds: list[DocCommand]) -> list[set[int]]:
     """For each command (in run order), the indices of every earlier command it needs: those that
     write a path it reads, and, transitively, what they need. A set-up needs the set-ups before it:
@@ -338,7 +359,7 @@ def prerequisites(cmds: list[DocCommand]) -> list[set[int]]:
     read = [reads(c) for c in cmds]
     setups = [phase(c) == 0 for c in cmds]
     for j in range(len(cmds)):
-        direct = {i for i in range(j) if any(overlaps(w, r) for w in written[i] for r in read[j])}
+        direct = {i for i in range(j) if feeds(written[i], read[j])}
         if setups[j]:
             direct |= {i for i in range(j) if setups[i]}
         needs.append(set().union(direct, *(needs[i] for i in direct)))

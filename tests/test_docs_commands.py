@@ -226,3 +226,27 @@ def test_command_paths_and_prerequisites():
     assert dc.prerequisites([record, train, other, copy, table]) == [set(), {0}, set(), {2}, {0, 1, 2, 3}]
     setups = [dc.DocCommand(f"x.md:{i}", "shell", f"bash scripts/setup_venv.sh && .venv/bin/kdp-{i}") for i in (1, 2)]
     assert dc.prerequisites(setups) == [set(), {0}], "set-ups install into one venv: never at once"
+
+
+def test_every_output_a_command_reads_is_written_before_it():
+    """A command that reads ``outputs/...`` runs after a command that writes it, in the shrunk
+    docs: a loop runs its first item only, so a later command may not read what only the loop's
+    other items would write (use a glob over the items, or the copies in docs/results)."""
+    written = [dc.writes(c) for c in COMMANDS]
+    missing = []
+    for j, cmd in enumerate(COMMANDS):
+        for path in dc.reads(cmd):
+            own = dc.feeds(written[j], {path})  # a loop reading what it wrote itself
+            if path.startswith("outputs/") and not own and not any(dc.feeds(written[i], {path}) for i in range(j)):
+                missing.append(f"{cmd.source}: reads {path}, which no command before it writes")
+    assert not missing, "\n".join(missing)
+
+
+def test_a_recording_that_drives_with_a_trained_checkpoint_runs_after_the_training(monkeypatch):
+    docs = [("x.md:1", ".venv/bin/kdp-record --root outputs/d --repo-id local/d"),
+            ("x.md:2", ".venv/bin/kdp-record --root outputs/g --repo-id local/g --policy outputs/t/checkpoints/last"),
+            ("x.md:3", ".venv/bin/kdp-record --root outputs/m --repo-id local/m --merge outputs/d outputs/g"),
+            ("x.md:4", ".venv/bin/kdp-train --dataset-root outputs/d --output-dir outputs/t"),
+            ("x.md:5", ".venv/bin/kdp-train --dataset-root outputs/m --output-dir outputs/t2")]
+    monkeypatch.setattr(dc, "all_commands", lambda: [dc.DocCommand(s, "shell", t) for s, t in docs])
+    assert [c.source for c in dc.ordered_commands()] == ["x.md:1", "x.md:4", "x.md:2", "x.md:3", "x.md:5"]
