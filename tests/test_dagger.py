@@ -113,9 +113,30 @@ def test_bad_dagger_arguments_are_refused(tmp_path, capsys, args, match):
     assert match in capsys.readouterr().err and not root.exists()
 
 
-def test_dagger_flags_need_a_policy(tmp_path, capsys):
-    assert rec.main(["--root", str(tmp_path / "x"), "--beta", "0.5", "--no-progress"]) == 2
-    assert "only apply with --policy" in capsys.readouterr().err
+@pytest.mark.parametrize("flag", [["--beta", "0.5"], ["--threads", "1"]])
+def test_dagger_flags_need_a_policy(tmp_path, capsys, flag):
+    assert rec.main(["--root", str(tmp_path / "x"), *flag, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "only apply with --policy" in err and flag[0] in err
+
+
+def test_threads_sets_torch_threads_and_leaves_the_data_unchanged(rounds, tmp_path, capsys):
+    import torch
+
+    base, _ = rounds
+    before = torch.get_num_threads()
+    try:
+        assert rec.main(["--root", str(tmp_path / "t1"), "--policy", str(CKPT), "--beta", "0", "--seed", "1000",
+                         "--scenarios", SCEN[0], "--episodes", "1", "--max-episode-steps", str(STEPS),
+                         "--threads", "1", "--no-progress"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    a, b = _columns(base / "b0"), _columns(tmp_path / "t1")
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert rec.main(["--root", str(tmp_path / "t0"), "--policy", str(CKPT), "--threads", "0", "--no-progress"]) == 2
+    assert "--threads must be >= 1" in capsys.readouterr().err and not (tmp_path / "t0").exists()
 
 
 def test_drop_failed_drops_the_drivers_failures(tmp_path):

@@ -636,6 +636,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-inference-steps", type=int, default=None,
                    help="with --policy, kdp/diffusion: denoising steps (default 10)")
     p.add_argument("--device", default="cpu", help="with --policy: torch device of the policy")
+    p.add_argument("--threads", type=int, default=None,
+                   help="with --policy: torch threads (default: torch's choice, one per core); on a shared CPU "
+                        "give each of the recordings running side by side 1, or they oversubscribe the cores")
     p.add_argument("--merge", nargs="+", metavar="DATASET", default=None,
                    help="instead of recording: combine these finished datasets (equal features) into --root "
                         "with LeRobot's aggregate_datasets")
@@ -659,11 +662,18 @@ def main(argv: list[str] | None = None) -> int:
         return _main_merge(args)
     if args.policy is None:
         dagger_only = [flag for flag, on in (("--drop-failed", args.drop_failed), ("--beta", args.beta != 0.0),
-                       ("--noise-scheduler", args.noise_scheduler), ("--num-inference-steps", args.num_inference_steps))
-                       if on]
+                       ("--noise-scheduler", args.noise_scheduler), ("--num-inference-steps", args.num_inference_steps),
+                       ("--threads", args.threads is not None)) if on]
         if dagger_only:
             print(f"kdp-record: error: {', '.join(dagger_only)} only apply with --policy", file=sys.stderr)
             return 2
+    if args.threads is not None:
+        if args.threads < 1:
+            print(f"kdp-record: error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+            return 2
+        import torch
+
+        torch.set_num_threads(args.threads)
     keep_failed = False if args.drop_failed else args.keep_failed
     try:
         summary = record(args.root, args.repo_id, args.scenarios, args.episodes, args.seed, keep_failed,
@@ -698,7 +708,7 @@ def main(argv: list[str] | None = None) -> int:
 # without "--", dashes as underscores)
 _RECORDING_FLAGS = ("--scenarios", "--episodes", "--seed", "--keep-failed", "--drop-failed", "--max-episode-steps",
                     "--video", "--expert-style", "--noise", "--policy", "--beta", "--noise-scheduler",
-                    "--num-inference-steps", "--device")
+                    "--num-inference-steps", "--device", "--threads")
 
 
 def _main_merge(args) -> int:
