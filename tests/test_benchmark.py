@@ -112,13 +112,13 @@ def test_sampling_policy_episodes_do_not_depend_on_batching(shipped_checkpoint):
     assert actor.per_episode_noise
     one = bm.benchmark(actor, ["Intersection"], 3, batch_envs=1, progress=False, max_episode_steps=12)
     three = bm.benchmark(actor, ["Intersection"], 3, batch_envs=3, progress=False, max_episode_steps=12)
-    # the same episodes up to the float rounding of batched matmuls (~1e-8 here; an action that
+    # the same episodes up to the float rounding of batched matmuls (1e-8 to 2e-6 by CPU; an action that
     # sat exactly on a decision boundary could still tip, which is why seeds and not waves are the unit)
     for a, b in zip(one["episodes"], three["episodes"], strict=True):
         assert {k: v for k, v in a.items() if isinstance(v, (bool, int, str))} == \
             {k: v for k, v in b.items() if isinstance(v, (bool, int, str))}
         for key in ("reward", "mean_speed", "acc_variance"):
-            assert a[key] == pytest.approx(b[key], rel=1e-6, abs=1e-9), key
+            assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-9), key
     # and the noise is really there: another seed set gives other episodes
     other = bm.benchmark(actor, ["Intersection"], 3, seed=200_000, batch_envs=3, progress=False,
                          max_episode_steps=12)

@@ -366,7 +366,8 @@ def test_training_works_for_design(router_input):
     for term in ("balance_loss", "mi"):
         grads = torch.autograd.grad(terms[term], routers, retain_graph=True)
         assert all(torch.isfinite(g).all() and g.abs().sum() > 0 for g in grads), term
-    assert float(terms["mi"].detach()) > 0
+    # an MI estimate: >= 0 up to float rounding (near 0 at the random init; -3e-10 seen on one CPU)
+    assert float(terms["mi"].detach()) > -1e-6
     loss, metrics = policy.forward(batch)
     grads = torch.autograd.grad(loss, routers)
     assert all(g.abs().sum() > 0 for g in grads)
