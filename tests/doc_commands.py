@@ -321,6 +321,11 @@ def writes(cmd: DocCommand) -> set[str]:
             out.add(words[-1])
         if program == "lerobot-eval" and not any(w.startswith("--output_dir") for w in words):
             out.add("outputs/eval")
+        if program == "kdp-select":  # into the run it reads: the best link, and the selection by default
+            for run in flag_values(words, ("--run",)):
+                out.add(f"{run.rstrip('/')}/checkpoints/best")
+                if not flag_values(words, ("--out",)):
+                    out.add(f"{run.rstrip('/')}/selection")
     return out
 
 
@@ -370,7 +375,7 @@ def prerequisites(cmds: list[DocCommand]) -> list[set[int]]:
 #: ``pytest tests/test_docs_commands.py --durations=0``): most of it is starting Python and
 #: importing LeRobot, so programs differ little; the tools that only read JSON take about a second.
 COST_S = {"kdp-record": 15, "kdp-train": 12, "lerobot-train": 17, "lerobot-eval": 30, "kdp-benchmark": 15,
-          "kdp-analyze": 15, "kdp-demo": 27, "cp": 1, "results_table.py": 1, "seed_summary.py": 1,
+          "kdp-analyze": 15, "kdp-select": 20, "kdp-demo": 27, "cp": 1, "results_table.py": 1, "seed_summary.py": 1,
           "routing_mi.py": 1, "train_log_summary.py": 1, "bench_policy.py": 25}
 DEFAULT_COST_S = 12
 

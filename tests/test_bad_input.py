@@ -69,6 +69,30 @@ def test_benchmark_cli_accepts_a_user_spelling(tmp_path, capsys):
     assert list(result["summary"]) == ["Roundabout"] and result["episodes"][0]["steps"] == 3
 
 
+THREADS_CLIS = {
+    "kdp-benchmark": ("kdp_lerobot.evaluation.benchmark", ["--policy", "expert"]),
+    "kdp-analyze": ("kdp_lerobot.evaluation.analysis", ["--policy", "nowhere"]),
+    "kdp-demo": ("kdp_lerobot.evaluation.demo", []),
+    "kdp-record": ("kdp_lerobot.dataset.record", ["--root", "nowhere", "--policy", "nowhere"]),
+    "kdp-train": ("kdp_lerobot.training.inmemory", ["--dataset-root", "nowhere", "--output-dir", "nowhere"]),
+    "kdp-select": ("kdp_lerobot.evaluation.select", ["--run", "nowhere"]),
+}
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "two"])
+@pytest.mark.parametrize("cli", sorted(THREADS_CLIS))
+def test_every_cli_rejects_a_thread_count_below_one_the_same_way(cli, value, tmp_path, monkeypatch, capsys):
+    """``--threads 0`` is refused, not silently read as torch's default."""
+    import importlib
+
+    monkeypatch.chdir(tmp_path)
+    module, args = THREADS_CLIS[cli]
+    with pytest.raises(SystemExit) as exit_:
+        importlib.import_module(module).main([*args, "--threads", value])
+    assert exit_.value.code == 2
+    assert "argument --threads: must be" in capsys.readouterr().err and not any(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("task", ["roundabout", "Roundabout", "ROUNDABOUT-v0", "kdp_lerobot/Roundabout-v0"])
 def test_lerobot_env_config_accepts_user_spellings(task):
     import lerobot_policy_kdp  # noqa: F401

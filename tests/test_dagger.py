@@ -136,8 +136,10 @@ def test_threads_sets_torch_threads_and_keeps_the_episode(rounds, tmp_path, caps
     a, b = _columns(base / "b0"), _columns(tmp_path / "t1")
     for key in a:
         np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-4, err_msg=key)
-    assert rec.main(["--root", str(tmp_path / "t0"), "--policy", str(CKPT), "--threads", "0", "--no-progress"]) == 2
-    assert "--threads must be >= 1" in capsys.readouterr().err and not (tmp_path / "t0").exists()
+    with pytest.raises(SystemExit) as exc:
+        rec.main(["--root", str(tmp_path / "t0"), "--policy", str(CKPT), "--threads", "0", "--no-progress"])
+    assert exc.value.code == 2
+    assert "argument --threads: must be >= 1, got 0" in capsys.readouterr().err and not (tmp_path / "t0").exists()
 
 
 def test_drop_failed_drops_the_drivers_failures(tmp_path):

@@ -115,6 +115,12 @@ def _check_outputs(text: str, ws: Path, started: float) -> None:
         n = int(_flag(text, "--episodes"))
         assert len(result["episodes"]) == n * len(result["summary"])
         assert all(ep["steps"] <= dc.SHRUNK_EPISODE_STEPS for ep in result["episodes"])
+    elif program == "kdp-select" and "$" not in text:
+        run = ws / _flag(text, "--run")
+        record = json.loads((ws / (_flag(text, "--out") or f"{_flag(text, '--run')}/selection") / "selection.json").read_text())
+        steps = sorted(int(d.name) for d in (run / "checkpoints").iterdir() if d.name.isdigit())
+        assert [r["step"] for r in record["checkpoints"]] == steps, "a checkpoint of the run was not scored"
+        assert (run / "checkpoints" / "best" / "pretrained_model" / "config.json").is_file()
 
 
 @pytest.mark.parametrize(("cmd", "shard"), RUNS)
@@ -226,6 +232,11 @@ def test_command_paths_and_prerequisites():
     assert dc.prerequisites([record, train, other, copy, table]) == [set(), {0}, set(), {2}, {0, 1, 2, 3}]
     setups = [dc.DocCommand(f"x.md:{i}", "shell", f"bash scripts/setup_venv.sh && .venv/bin/kdp-{i}") for i in (1, 2)]
     assert dc.prerequisites(setups) == [set(), {0}], "set-ups install into one venv: never at once"
+    pick = dc.DocCommand("x.md:7", "shell", ".venv/bin/kdp-select --run outputs/t --episodes 20")
+    best = dc.DocCommand("x.md:8", "shell", ".venv/bin/kdp-benchmark --policy outputs/t/checkpoints/best/pretrained_model")
+    assert dc.writes(pick) == {"outputs/t/checkpoints/best", "outputs/t/selection"}
+    assert dc.reads(pick) == {"outputs/t"}
+    assert dc.prerequisites([record, train, pick, best]) == [set(), {0}, {0, 1}, {0, 1, 2}]
 
 
 def test_every_output_a_command_reads_is_written_before_it():

@@ -170,6 +170,20 @@ def scenarios_arg(text: str) -> list[str]:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+def threads_arg(text: str) -> int:
+    """``argparse`` type for ``--threads`` (torch's thread count), the same in every CLI: a whole number
+    >= 1. Zero is refused rather than read as "torch's default", which leaving the flag out already means."""
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
 SCENARIOS_HELP = f"'all' or a comma list of {', '.join(SCENARIOS)} (any case, e.g. in_ramp or InRamp-v0)"
 
 

@@ -636,7 +636,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-inference-steps", type=int, default=None,
                    help="with --policy, kdp/diffusion: denoising steps (default 10)")
     p.add_argument("--device", default="cpu", help="with --policy: torch device of the policy")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=spec.threads_arg, default=None,
                    help="with --policy: torch threads (default: torch's choice, one per core); on a shared CPU "
                         "give each of the recordings running side by side 1, or they oversubscribe the cores")
     p.add_argument("--merge", nargs="+", metavar="DATASET", default=None,
@@ -668,9 +668,6 @@ def main(argv: list[str] | None = None) -> int:
             print(f"kdp-record: error: {', '.join(dagger_only)} only apply with --policy", file=sys.stderr)
             return 2
     if args.threads is not None:
-        if args.threads < 1:
-            print(f"kdp-record: error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
-            return 2
         import torch
 
         torch.set_num_threads(args.threads)

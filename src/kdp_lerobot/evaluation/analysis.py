@@ -366,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise-scheduler", choices=["DDPM", "DDIM"], default=None)
     p.add_argument("--num-inference-steps", type=int, default=None)
     p.add_argument("--no-gif", action="store_true")
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--threads", type=spec.threads_arg, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--out", default="outputs/analysis")
     p.add_argument("--route-config", type=json.loads, default=None,
                    help='Route: the env config as JSON, e.g. \'{"blocks": ["SCurve", "TJunction"]}\' '
@@ -382,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
 
-    if args.threads:
+    if args.threads is not None:
         import torch
 
         torch.set_num_threads(args.threads)

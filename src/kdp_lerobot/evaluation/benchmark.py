@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=EVAL_SEED_BASE, help="episode i uses seed + i (held out from recording)")
     p.add_argument("--batch-envs", type=int, default=8, help="envs stepped together, one batched policy call")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=spec.threads_arg, default=None,
                    help="torch threads; on a shared CPU, 1 avoids oversubscription (default: torch's choice)")
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the scenarios' time limits")
     p.add_argument("--noise-scheduler", choices=["DDPM", "DDIM"], default=None, help="kdp/diffusion: sampler")
@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
 
-    if args.threads:
+    if args.threads is not None:
         import torch
 
         torch.set_num_threads(args.threads)

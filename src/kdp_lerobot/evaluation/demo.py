@@ -25,14 +25,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise-scheduler", choices=["DDPM", "DDIM"], default="DDIM",
                    help="DDIM-10 keeps the demo to a few minutes on a CPU; DDPM-100 is the paper's sampler")
     p.add_argument("--num-inference-steps", type=int, default=10)
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--threads", type=spec.threads_arg, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--out", default="outputs/demo")
     args = p.parse_args(argv)
     if not (Path(args.policy) / "config.json").exists():
         print(f"kdp-demo: error: no checkpoint at {args.policy} (run from the repository root, or pass --policy)",
               file=sys.stderr)
         return 2
-    if args.threads:
+    if args.threads is not None:
         import torch
 
         torch.set_num_threads(args.threads)

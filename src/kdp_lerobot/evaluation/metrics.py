@@ -18,8 +18,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-#: Seeds for evaluation start here; recording uses 0, 1, 2, ... and tests use small seeds.
+#: Seeds for evaluation (test episodes) start here; recording uses 0, 1, 2, ... and tests use small seeds.
 EVAL_SEED_BASE = 100_000
+#: Validation seeds (choosing a checkpoint, ``kdp-select``) start here, apart from the test seeds below.
+VAL_SEED_BASE = 150_000
 
 
 @dataclass

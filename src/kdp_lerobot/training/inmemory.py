@@ -60,6 +60,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kdp_lerobot import spec
+
 #: The kdp_train.json fields that define a run: ``--resume`` refuses to continue with other values.
 RUN_FIELDS = ("dataset_root", "repo_id", "policy_type", "overrides", "steps", "batch_size", "seed", "stratify",
               "ema_decay", "init_from")
@@ -151,8 +153,6 @@ def load_columns(repo_id: str, root: str | Path):
     if visual:
         raise ValueError(f"kdp-train holds low-dimensional datasets in memory; {root} has image features {visual}")
     # Refuse, before any training, a dataset a trained policy could not drive the env with.
-    from kdp_lerobot import spec
-
     inputs = {k: tuple(f["shape"]) for k, f in ds.meta.features.items() if k.startswith("observation.")}
     action = ds.meta.features.get("action")
     problems = spec.feature_mismatches(inputs, None if action is None else tuple(action["shape"]))
@@ -518,7 +518,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=keep, help="default: 0")
     p.add_argument("--save-freq", type=int, default=None, help="also checkpoint every N steps")
     p.add_argument("--log-freq", type=int, default=100)
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--threads", type=spec.threads_arg, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--output-dir", required=True)
     p.add_argument("--stratify", action="store_true", default=keep,
                    help="every batch holds all tasks in equal shares (the mutual-information term is then "
@@ -534,7 +534,7 @@ def main(argv: list[str] | None = None) -> int:
                         "must equal the saved kdp_train.json")
     p.add_argument("--no-progress", action="store_true")
     args = vars(p.parse_args(argv))
-    if args["threads"]:
+    if args["threads"] is not None:
         torch.set_num_threads(args["threads"])
     try:
         if args["resume"]:
