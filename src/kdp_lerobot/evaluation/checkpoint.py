@@ -8,6 +8,7 @@ from deep inside LeRobot or ``load_state_dict``.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from kdp_lerobot import spec
@@ -63,3 +64,15 @@ def check_pretrained_model(path: str | Path, require_type: str | None = None) ->
     if problems:
         raise CheckpointError(f"{folder} does not fit the driving env: inputs/outputs " + "; ".join(problems))
     return config
+
+
+def point_link(checkpoints: Path, link: str, target: str) -> Path:
+    """Point ``checkpoints/<link>`` (``last``, ``best``) at the sibling folder ``target``: a relative
+    symlink written under a temporary name and renamed over the old one, so a reader never finds the
+    link missing or half-written."""
+    tmp = checkpoints / f".{link}-tmp"
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    tmp.symlink_to(target)
+    os.replace(tmp, checkpoints / link)
+    return checkpoints / link

@@ -60,13 +60,9 @@ def choose(rows: list[dict]) -> dict:
 
 def link_best(run: str | Path, step: int) -> Path:
     """Point ``checkpoints/best`` at ``<step>`` (relative, replaced atomically like ``last``)."""
-    root = Path(run) / "checkpoints"
-    tmp = root / ".best-tmp"
-    if tmp.is_symlink() or tmp.exists():
-        tmp.unlink()
-    tmp.symlink_to(f"{step:06d}")
-    os.replace(tmp, root / "best")
-    return root / "best"
+    from kdp_lerobot.evaluation.checkpoint import point_link
+
+    return point_link(Path(run) / "checkpoints", "best", f"{step:06d}")
 
 
 def markdown(rows: list[dict], best_step: int, scenarios: list[str], seeds: str) -> str:

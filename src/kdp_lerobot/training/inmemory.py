@@ -48,7 +48,6 @@ import argparse
 import contextlib
 import json
 import math
-import os
 import random
 import shutil
 import signal
@@ -295,11 +294,9 @@ def save_checkpoint(out_dir: Path, step: int, policy, pre, post, record: dict, w
     if final.exists():  # left by an interrupted run past the checkpoint being resumed from
         shutil.rmtree(final)
     tmp.rename(final)
-    link = root / ".last-tmp"
-    if link.is_symlink() or link.exists():
-        link.unlink()
-    link.symlink_to(name)
-    os.replace(link, root / "last")
+    from kdp_lerobot.evaluation.checkpoint import point_link
+
+    point_link(root, "last", name)
     return final / "pretrained_model"
 
 
