@@ -3,7 +3,8 @@
     .venv/bin/python scripts/seed_summary.py --model "KDP-small" outputs/bench/kdp_s0 outputs/bench/kdp_s1 --model "Baseline-T" outputs/bench/bt_s0 outputs/bench/bt_s1
 
 Each ``--model LABEL DIR...`` names one model and the ``kdp-benchmark`` output folders of its
-training seeds (``results.json`` in each). Per scenario it prints the mean over seeds with the
+training seeds (``results.json`` in each), or those ``results.json`` files themselves (the copies in
+docs/results). Per scenario it prints the mean over seeds with the
 sample standard deviation across seeds (the training-seed spread, which single-run comparisons
 hide), each seed's own rate, and the pooled rate over all the seeds' episodes with its Wilson 95 %
 interval (the evaluation noise of the pooled estimate; it does not include the seed spread).
@@ -21,10 +22,12 @@ from kdp_lerobot.evaluation.metrics import wilson_interval
 SCENARIO_ORDER = ("InRamp", "Intersection", "Roundabout")
 
 
-def _load(folder: str) -> dict:
-    path = Path(folder) / "results.json"
+def _load(place: str) -> dict:
+    """A ``kdp-benchmark --out`` folder, or its ``results.json`` (or a copy of it, as in docs/results)."""
+    path = Path(place) if place.endswith(".json") else Path(place) / "results.json"
     if not path.is_file():
-        raise SystemExit(f"seed_summary: {path} does not exist (run kdp-benchmark --out {folder} first)")
+        hint = "" if place.endswith(".json") else f" (run kdp-benchmark --out {place} first)"
+        raise SystemExit(f"seed_summary: {path} does not exist{hint}")
     return json.loads(path.read_text())
 
 
@@ -56,7 +59,7 @@ def summarize(models: list[tuple[str, list[dict]]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="seed_summary.py", description=__doc__.splitlines()[0])
     p.add_argument("--model", nargs="+", action="append", required=True, metavar=("LABEL", "DIR"),
-                   help="a model's label, then its kdp-benchmark output folders (one per training seed)")
+                   help="a model's label, then its kdp-benchmark output folders or results.json files (one per training seed)")
     args = p.parse_args(argv)
     models = []
     for group in args.model:

@@ -176,3 +176,22 @@ def test_seed_summary_means_spread_and_pooled_interval():
     lo, hi = wilson_interval(19, 20)
     assert cells == ["M", "InRamp", "2", "10", "0.950 +- 0.071", "0.90 / 1.00", f"0.950 [{lo:.2f}, {hi:.2f}]",
                      "0.050 +- 0.071", "0.10 / 0.00"]
+
+
+def test_seed_summary_reads_folders_and_results_files(tmp_path):
+    """A seed is a kdp-benchmark --out folder or its results.json (docs/results keeps copies); a
+    missing one is named."""
+    import importlib.util
+
+    spec_ = importlib.util.spec_from_file_location("seed_summary", REPO_ROOT / "scripts" / "seed_summary.py")
+    mod = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(mod)
+    result = {"summary": {"InRamp": {"episodes": 10, "success_rate": 0.9, "collision_rate": 0.1}}}
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "results.json").write_text(json.dumps(result))
+    (tmp_path / "copy.json").write_text(json.dumps(result))
+    assert mod._load(str(tmp_path / "run")) == mod._load(str(tmp_path / "copy.json")) == result
+    with pytest.raises(SystemExit, match="gone.json does not exist"):
+        mod._load(str(tmp_path / "gone.json"))
+    with pytest.raises(SystemExit, match="run kdp-benchmark --out"):
+        mod._load(str(tmp_path / "gone"))

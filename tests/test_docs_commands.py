@@ -19,12 +19,14 @@ import shlex
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import pytest
 
 import doc_commands as dc
+import forkserver
 from clitools import cli_environment
 from kdp_lerobot.env.registration import MAX_STEPS_VAR
 
@@ -33,6 +35,8 @@ VENV = Path(sys.executable).parent.parent
 HANG_GUARD_S = 600  # a guard against hangs only, not a timing assertion
 README_TEST_COMMAND = "bash scripts/setup_venv.sh && .venv/bin/python -m pytest -q -n auto --dist loadgroup"
 SETUP = "bash scripts/setup_venv.sh"
+#: Console scripts that run in the fork server (tests/forkserver.py), by name prefix.
+FORKED_SCRIPTS = ("kdp-", "lerobot-train", "lerobot-eval")
 COMMANDS = dc.ordered_commands()
 #: One shard per xdist worker (all commands in one shard without xdist).
 SHARDS = dc.shards(COMMANDS, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
@@ -47,8 +51,50 @@ def workspaces(tmp_path_factory) -> dict[int, Path]:
     return {}
 
 
+@pytest.fixture(scope="module")
+def fork_server():
+    """The socket of a fork server (tests/forkserver.py) that runs the console scripts of
+    :data:`FORKED_SCRIPTS` with their heavy imports done once, or None where
+    ``KDP_TEST_NO_FORKSERVER=1`` asks for plain processes."""
+    if os.environ.get("KDP_TEST_NO_FORKSERVER") == "1":
+        yield None
+        return
+    # A short path: Unix socket paths are limited to about 100 characters.
+    sock_dir = Path(tempfile.mkdtemp(prefix="kdpfs"))
+    sock = str(sock_dir / "s")
+    env = cli_environment()
+    env.pop(MAX_STEPS_VAR, None)
+    server = subprocess.Popen([str(VENV / "bin" / "python"), str(REPO / "tests" / "forkserver.py"), sock],
+                              env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout.readline().strip() == "ready", "the fork server did not start"
+        yield sock
+    finally:
+        server.kill()
+        server.wait()
+        shutil.rmtree(sock_dir, ignore_errors=True)
+
+
+def _venv_view(target: Path, socket_path: str | None) -> None:
+    """``.venv`` of a workspace: the test venv itself, or (with a fork server) a folder of links
+    to it whose ``bin/`` runs the :data:`FORKED_SCRIPTS` through the server."""
+    if socket_path is None:
+        target.symlink_to(VENV)
+        return
+    target.mkdir()
+    for entry in VENV.iterdir():
+        if entry.name != "bin":
+            (target / entry.name).symlink_to(entry)
+    (target / "bin").mkdir()
+    for entry in (VENV / "bin").iterdir():
+        if entry.name.startswith(FORKED_SCRIPTS):
+            forkserver.write_shim(target / "bin" / entry.name, entry.name, socket_path)
+        else:
+            (target / "bin" / entry.name).symlink_to(entry)
+
+
 @pytest.fixture
-def workspace(workspaces, shard: int, tmp_path_factory) -> Path:
+def workspace(workspaces, shard: int, fork_server, tmp_path_factory) -> Path:
     """The repository's layout for one shard, where its commands may write: docs/, datasets/ and
     scripts/ are copies (commands write figures and results there); the venv, tests and
     checkpoints are links."""
@@ -58,7 +104,7 @@ def workspace(workspaces, shard: int, tmp_path_factory) -> Path:
             shutil.copytree(REPO / name, ws / name)
         for name in ("checkpoints", "tests", "pyproject.toml"):
             (ws / name).symlink_to(REPO / name)
-        (ws / ".venv").symlink_to(VENV)
+        _venv_view(ws / ".venv", fork_server)
         workspaces[shard] = ws
     return workspaces[shard]
 
@@ -155,6 +201,29 @@ def test_documented_command_runs(cmd: dc.DocCommand, shard: int, workspace: Path
     assert "XDG_RUNTIME_DIR" not in out, f"{where}: the headless renderer is not silent"
     if cmd.kind == "shell":
         _check_outputs(text, workspace, started)
+
+
+def test_fork_server_runs_a_script_as_its_installed_wrapper_does(fork_server, tmp_path):
+    """A console script through the fork server's shim gives what the installed wrapper gives: the
+    same exit code and messages for bad input, in the caller's cwd and environment."""
+    if fork_server is None:
+        pytest.skip("KDP_TEST_NO_FORKSERVER=1: the documented commands run as plain processes")
+    _venv_view(tmp_path / ".venv", fork_server)
+    env = cli_environment()
+    line = ".venv/bin/kdp-select --run outputs/missing_run --threads 0"
+    shim = _run(line, tmp_path, env)
+    real = _run(line.replace(".venv", str(VENV)), tmp_path, env)
+    assert shim.returncode == real.returncode == 2
+    assert shim.stdout.replace(str(VENV), ".venv") == real.stdout.replace(str(VENV), ".venv")
+    assert "argument --threads: must be >= 1, got 0" in shim.stdout
+    # The child works in the shim's cwd: a relative folder that exists there only.
+    (tmp_path / "outputs" / "empty_run").mkdir(parents=True)
+    empty = _run(".venv/bin/kdp-select --run outputs/empty_run", tmp_path, env)
+    assert empty.returncode != 0 and "is not a folder" not in empty.stdout and "empty_run" in empty.stdout
+    # ... and imports kdp_lerobot afresh under the shim's environment (the envs read the variable
+    # when they are registered).
+    bad = _run(".venv/bin/kdp-benchmark --policy expert --episodes 1", tmp_path, {**env, MAX_STEPS_VAR: "zero"})
+    assert bad.returncode != 0 and f"{MAX_STEPS_VAR} must be a positive integer" in bad.stdout
 
 
 def test_every_doc_command_is_literal():
