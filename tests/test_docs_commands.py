@@ -96,8 +96,8 @@ def _venv_view(target: Path, socket_path: str | None) -> None:
 @pytest.fixture
 def workspace(workspaces, shard: int, fork_server, tmp_path_factory) -> Path:
     """The repository's layout for one shard, where its commands may write: docs/, datasets/ and
-    scripts/ are copies (commands write figures and results there); the venv, tests and
-    checkpoints are links."""
+    scripts/ are copies (commands write figures and results there); tests and checkpoints are
+    links, and the venv is a link or a folder of links (:func:`_venv_view`)."""
     if shard not in workspaces:
         ws = tmp_path_factory.mktemp(f"docs_workspace_{shard}")
         for name in ("docs", "datasets", "scripts"):
