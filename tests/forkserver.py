@@ -1,17 +1,20 @@
-"""A fork server for the documented commands: import the heavy libraries once, fork per run.
+"""A fork server for the tests' console-script runs: import the heavy libraries once, fork per run.
 
-About 200 documented commands run in the suite, each a fresh ``.venv/bin/kdp-*`` or ``lerobot-*``
-process, and each of those spends about 10 CPU-seconds importing torch, LeRobot, diffusers and
-highway-env before it does its few shrunk steps. This server imports them once; a run is then a
-``fork()`` of it that becomes the console script: the child takes the caller's stdin/stdout/stderr
-(passed over a Unix socket), working directory, environment and argv, and calls the script's entry
-point exactly as the installed wrapper does (``sys.exit(main())``), so argparse, exit codes,
-tracebacks and atexit handlers are the script's own (:func:`run_as_script`). Only third-party libraries are
-preloaded: ``kdp_lerobot`` reads ``KDP_MAX_EPISODE_STEPS`` when it registers the envs, so it is
+About 200 documented commands and a few dozen other CLI runs happen in the suite, each a fresh
+``.venv/bin/kdp-*`` or ``lerobot-*`` process, and each of those spends about 10 CPU-seconds
+importing torch, LeRobot, diffusers and highway-env before it does its few shrunk steps. This
+server imports them once; a run is then a ``fork()`` of it that becomes the console script: the
+child takes the caller's stdin/stdout/stderr (passed over a Unix socket), working directory,
+environment and argv, and calls the script's entry point exactly as the installed wrapper does
+(``sys.exit(main())``), so argparse, exit codes, tracebacks and atexit handlers are the script's
+own (:func:`run_as_script`). Only third-party libraries are preloaded: ``kdp_lerobot`` reads ``KDP_MAX_EPISODE_STEPS`` when it registers the envs, so it is
 imported fresh in every child, with that child's environment.
 
 The caller is a shim with the console script's name (:func:`write_shim`), so shell commands, loops
-included, run unchanged: ``.venv/bin/kdp-train ...`` in a test workspace is the shim.
+included, run unchanged: ``.venv/bin/kdp-train ...`` in a test workspace is the shim. The shim
+forwards the signals it gets to its run and ends as the run ends (with its exit code, or killed by
+the same signal), and a shim that is killed takes its run down with it, so a test that signals or
+kills a console-script process sees what it would see of the installed script.
 
     python forkserver.py SOCKET   # prints "ready" once it accepts runs
 """
@@ -24,6 +27,7 @@ import importlib
 import json
 import os
 import select
+import signal
 import socket
 import struct
 import sys
@@ -71,7 +75,8 @@ def _become(conn: socket.socket):
 
 
 def serve(path: str):
-    """Accept runs until killed. Returns (in a forked child only) the entry point to call."""
+    """Accept runs until killed or orphaned. Returns (in a forked child only) the entry point to call."""
+    parent = os.getppid()
     for name in PRELOAD:
         importlib.import_module(name)
     gc.freeze()  # the children's collections then leave the preloaded objects (and their pages) alone
@@ -80,9 +85,16 @@ def serve(path: str):
     server.listen(16)
     print("ready", flush=True)
     running: dict[int, socket.socket] = {}  # child pid -> the shim waiting for its exit status
-    while True:
-        ready, _, _ = select.select([server], [], [], 0.05)
-        if ready:
+    hangups = select.poll()  # a shim never writes after its request: its hang-up means it was killed
+    hangups.register(server, select.POLLIN)
+    while os.getppid() == parent:  # the test process that started the server is gone: stop too
+        for fd, event in hangups.poll(50):
+            if fd != server.fileno():
+                # The shim is gone; its run goes too, as a plain process would have with it.
+                pid = next(p for p, c in running.items() if c.fileno() == fd)
+                hangups.unregister(fd)
+                os.kill(pid, signal.SIGKILL)
+                continue
             conn, _ = server.accept()
             with warnings.catch_warnings():
                 # pyarrow's jemalloc keeps a background thread; jemalloc is fork-safe (it
@@ -95,34 +107,67 @@ def serve(path: str):
                     other.close()
                 return _become(conn)
             running[pid] = conn
+            try:
+                conn.sendall(_STATUS.pack(pid))  # the shim forwards its signals to this pid
+            except OSError:
+                pass  # the shim is already gone: the poll sees it next
+            # POLLRDHUP, not POLLIN: the request may still be unread by the child.
+            hangups.register(conn, select.POLLRDHUP)
         while running:
             pid, status = os.waitpid(-1, os.WNOHANG)
             if pid == 0:
                 break
             conn = running.pop(pid)
             try:
+                hangups.unregister(conn)
+            except KeyError:
+                pass  # unregistered when its shim hung up
+            try:
                 conn.sendall(_STATUS.pack(os.waitstatus_to_exitcode(status)))
             except OSError:
                 pass  # the shim is gone (killed by a timeout): nobody to tell
             conn.close()
+    sys.exit(0)
 
 
 SHIM = '''#!{python} -IS
 # A console script run by the test fork server (tests/forkserver.py).
-import json, os, socket, struct, sys
+import json, os, signal, socket, struct, sys
+
+
+def receive_int():
+    data = b""
+    while len(data) < 4:
+        chunk = conn.recv(4 - len(data))
+        if not chunk:
+            sys.exit("fork server: the run ended without an exit status")
+        data += chunk
+    return struct.unpack("!i", data)[0]
+
+
 conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
 conn.connect({socket_path!r})
 request = json.dumps({{"script": {script!r}, "argv": sys.argv, "cwd": os.getcwd(), "env": dict(os.environ)}}).encode()
 socket.send_fds(conn, [struct.pack("!I", len(request))], [0, 1, 2])
 conn.sendall(request)
-status = b""
-while len(status) < 4:
-    chunk = conn.recv(4 - len(status))
-    if not chunk:
-        sys.exit("fork server: the run ended without an exit status")
-    status += chunk
-code = struct.unpack("!i", status)[0]
-sys.exit(code if code >= 0 else 128 - code)
+run = receive_int()
+
+
+def forward(signum, frame):  # the run gets the signals the shim gets
+    try:
+        os.kill(run, signum)
+    except ProcessLookupError:
+        pass  # it has just ended: its status is on the way
+
+
+for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGUSR2):
+    signal.signal(signum, forward)
+code = receive_int()
+if code < 0:  # the run died of a signal: so does the shim, for the caller's returncode
+    if -code not in (signal.SIGKILL, signal.SIGSTOP):
+        signal.signal(-code, signal.SIG_DFL)
+    os.kill(os.getpid(), -code)
+sys.exit(code)
 '''
 
 

@@ -157,15 +157,21 @@ def test_policy_actor_passes_each_envs_task_string(shipped_checkpoint, tmp_path)
     assert seen[0] == [TASKS["InRamp"]] * 2 and seen[-1] == [TASKS["Roundabout"]] * 2
 
 
-def test_seed_summary_means_spread_and_pooled_interval():
-    """scripts/seed_summary.py: mean and sample sd over seeds, and the pooled Wilson interval, by hand."""
+def _seed_summary_module():
+    """scripts/seed_summary.py as a module (scripts/ is not a package)."""
     import importlib.util
-
-    from kdp_lerobot.evaluation.metrics import wilson_interval
 
     spec_ = importlib.util.spec_from_file_location("seed_summary", REPO_ROOT / "scripts" / "seed_summary.py")
     mod = importlib.util.module_from_spec(spec_)
     spec_.loader.exec_module(mod)
+    return mod
+
+
+def test_seed_summary_means_spread_and_pooled_interval():
+    """scripts/seed_summary.py: mean and sample sd over seeds, and the pooled Wilson interval, by hand."""
+    from kdp_lerobot.evaluation.metrics import wilson_interval
+
+    mod = _seed_summary_module()
 
     def result(success, collision):
         return {"summary": {"InRamp": {"episodes": 10, "success_rate": success, "collision_rate": collision}}}
@@ -181,11 +187,7 @@ def test_seed_summary_means_spread_and_pooled_interval():
 def test_seed_summary_reads_folders_and_results_files(tmp_path):
     """A seed is a kdp-benchmark --out folder or its results.json (docs/results keeps copies); a
     missing one is named."""
-    import importlib.util
-
-    spec_ = importlib.util.spec_from_file_location("seed_summary", REPO_ROOT / "scripts" / "seed_summary.py")
-    mod = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(mod)
+    mod = _seed_summary_module()
     result = {"summary": {"InRamp": {"episodes": 10, "success_rate": 0.9, "collision_rate": 0.1}}}
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "results.json").write_text(json.dumps(result))

@@ -19,7 +19,6 @@ import shlex
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import pytest
 
 import doc_commands as dc
 import forkserver
-from clitools import cli_environment
+from clitools import FORKED_SCRIPTS, cli_environment, fork_server_socket
 from kdp_lerobot.env.registration import MAX_STEPS_VAR
 
 REPO = dc.REPO
@@ -35,8 +34,6 @@ VENV = Path(sys.executable).parent.parent
 HANG_GUARD_S = 600  # a guard against hangs only, not a timing assertion
 README_TEST_COMMAND = "bash scripts/setup_venv.sh && .venv/bin/python -m pytest -q -n auto --dist loadgroup"
 SETUP = "bash scripts/setup_venv.sh"
-#: Console scripts that run in the fork server (tests/forkserver.py), by name prefix.
-FORKED_SCRIPTS = ("kdp-", "lerobot-train", "lerobot-eval")
 COMMANDS = dc.ordered_commands()
 #: One shard per xdist worker (all commands in one shard without xdist).
 SHARDS = dc.shards(COMMANDS, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
@@ -52,27 +49,10 @@ def workspaces(tmp_path_factory) -> dict[int, Path]:
 
 
 @pytest.fixture(scope="module")
-def fork_server():
-    """The socket of a fork server (tests/forkserver.py) that runs the console scripts of
-    :data:`FORKED_SCRIPTS` with their heavy imports done once, or None where
-    ``KDP_TEST_NO_FORKSERVER=1`` asks for plain processes."""
-    if os.environ.get("KDP_TEST_NO_FORKSERVER") == "1":
-        yield None
-        return
-    # A short path: Unix socket paths are limited to about 100 characters.
-    sock_dir = Path(tempfile.mkdtemp(prefix="kdpfs"))
-    sock = str(sock_dir / "s")
-    env = cli_environment()
-    env.pop(MAX_STEPS_VAR, None)
-    server = subprocess.Popen([str(VENV / "bin" / "python"), str(REPO / "tests" / "forkserver.py"), sock],
-                              env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
-    try:
-        assert server.stdout.readline().strip() == "ready", "the fork server did not start"
-        yield sock
-    finally:
-        server.kill()
-        server.wait()
-        shutil.rmtree(sock_dir, ignore_errors=True)
+def fork_server() -> str | None:
+    """The socket of this worker's fork server (:func:`clitools.fork_server_socket`), or None
+    where ``KDP_TEST_NO_FORKSERVER=1`` asks for plain processes."""
+    return fork_server_socket()
 
 
 def _venv_view(target: Path, socket_path: str | None) -> None:

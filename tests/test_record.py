@@ -197,9 +197,10 @@ def test_dart_noise_keeps_expert_labels_and_replays(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-# Faults: real signals to a real kdp-record process, failed and interrupted --overwrite
+# Faults: real signals to a real kdp-record run, failed and interrupted --overwrite. The runs go
+# through the test fork server's shim (tests/forkserver.py), which forwards the signals it gets;
+# KDP_TEST_NO_FORKSERVER=1 makes them plain processes.
 
-KDP_RECORD = console_script("kdp-record")
 STEPS = 20  # --max-episode-steps of the subprocess runs: every episode is 20 frames (with --keep-failed)
 HANG = 240  # s; a hang guard only, no run comes close
 
@@ -233,7 +234,7 @@ def _run_and_signal(tmp_path: Path, root: Path, pause: str, signals: list[tuple[
     wait for the recorder's log line acknowledging it, then let it go on. Returns (exit code, stdout, stderr)."""
     marker, out, err = tmp_path / "paused", tmp_path / "stdout", tmp_path / "stderr"
     env = cli_environment(KDP_RECORD_TEST_PAUSE=pause, KDP_RECORD_TEST_MARKER=str(marker))
-    cmd = [os.fspath(KDP_RECORD), "--root", os.fspath(root), "--scenarios", "InRamp", "--keep-failed",
+    cmd = [os.fspath(console_script("kdp-record")), "--root", os.fspath(root), "--scenarios", "InRamp", "--keep-failed",
            "--max-episode-steps", str(STEPS), "--no-progress", *args]
     with out.open("w") as fo, err.open("w") as fe:
         proc = subprocess.Popen(cmd, env=env, stdout=fo, stderr=fe)
@@ -258,6 +259,41 @@ def _run_and_signal(tmp_path: Path, root: Path, pause: str, signals: list[tuple[
                 proc.kill()
                 proc.wait()
     return proc.returncode, out.read_text(), err.read_text()
+
+
+def _processes_working_in(folder: Path) -> list[int]:
+    """The processes whose working directory is ``folder``."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and Path(os.readlink(entry / "cwd")) == folder:
+                pids.append(int(entry.name))
+        except OSError:
+            pass  # gone meanwhile, or a zombie
+    return pids
+
+
+def test_killed_kdp_record_leaves_no_process_behind(tmp_path):
+    """SIGKILL to kdp-record, as a hang guard sends it: nothing of the run keeps running (through the
+    fork server, the shim's forked run is killed with the shim)."""
+    cwd, marker = tmp_path / "run", tmp_path / "paused"
+    cwd.mkdir()
+    env = cli_environment(KDP_RECORD_TEST_PAUSE="rollout", KDP_RECORD_TEST_MARKER=str(marker))
+    proc = subprocess.Popen([os.fspath(console_script("kdp-record")), "--root", "data/kdp", "--scenarios", "InRamp",
+                             "--episodes", "1", "--no-progress"], cwd=cwd, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + HANG
+    while not marker.exists():
+        assert proc.poll() is None, f"kdp-record exited ({proc.returncode}) before pausing:\n{proc.stderr.read()}"
+        assert time.monotonic() < deadline, "kdp-record hangs before pausing"
+        time.sleep(0.05)
+    assert _processes_working_in(cwd), "the paused run is not found by its working directory"
+    proc.kill()
+    proc.wait()
+    while (left := _processes_working_in(cwd)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not left, f"processes of the killed run still running: {left}"
+    marker.unlink()
 
 
 @pytest.mark.parametrize("pause", ["rollout:2", "add_frame:2"])
