@@ -8,11 +8,18 @@ docs/results). Per scenario it prints the mean over seeds with the
 sample standard deviation across seeds (the training-seed spread, which single-run comparisons
 hide), each seed's own rate, and the pooled rate over all the seeds' episodes with its Wilson 95 %
 interval (the evaluation noise of the pooled estimate; it does not include the seed spread).
+
+With exactly two models it also prints, per scenario, the difference of their seed means, how many
+seed pairings the first model wins, and the exact two-sided permutation p-value of the difference
+with the training seeds as the units (every split of the pooled seeds into two groups of the
+original sizes). With three seeds each the smallest possible p is 0.10: three seeds can show a
+consistent direction, not establish a difference at the 5 % level.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 from pathlib import Path
@@ -56,6 +63,35 @@ def summarize(models: list[tuple[str, list[dict]]]) -> str:
     return "\n".join(lines)
 
 
+def permutation_p(a: list[float], b: list[float]) -> float:
+    """Exact two-sided permutation p-value of ``mean(a) - mean(b)``, the seeds as the units."""
+    pooled = a + b
+    observed = abs(statistics.mean(a) - statistics.mean(b))
+    hits = splits = 0
+    for chosen in itertools.combinations(range(len(pooled)), len(a)):
+        x = [pooled[i] for i in chosen]
+        y = [v for i, v in enumerate(pooled) if i not in chosen]
+        splits += 1
+        hits += abs(statistics.mean(x) - statistics.mean(y)) >= observed - 1e-9
+    return hits / splits
+
+
+def compare(models: list[tuple[str, list[dict]]]) -> str:
+    """Markdown table for two models: per scenario, the success difference over training seeds."""
+    (label_a, res_a), (label_b, res_b) = models
+    lines = [f"| scenario | success, {label_a} minus {label_b} (seed means) | pairings won by {label_a} | "
+             "permutation p over seeds (two-sided) |", "|---|---|---|---|"]
+    for scenario in SCENARIO_ORDER:
+        a = [r["summary"][scenario]["success_rate"] for r in res_a if scenario in r["summary"]]
+        b = [r["summary"][scenario]["success_rate"] for r in res_b if scenario in r["summary"]]
+        if not a or not b:
+            continue
+        wins = sum(x > y for x in a for y in b)
+        lines.append(f"| {scenario} | {statistics.mean(a) - statistics.mean(b):+.3f} | {wins} of {len(a) * len(b)} | "
+                     f"{permutation_p(a, b):.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="seed_summary.py", description=__doc__.splitlines()[0])
     p.add_argument("--model", nargs="+", action="append", required=True, metavar=("LABEL", "DIR"),
@@ -67,6 +103,9 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--model {group[0]!r} needs at least one kdp-benchmark folder after its label")
         models.append((group[0], [_load(d) for d in group[1:]]))
     print(summarize(models))
+    if len(models) == 2:
+        print()
+        print(compare(models))
     return 0
 
 

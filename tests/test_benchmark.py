@@ -197,3 +197,21 @@ def test_seed_summary_reads_folders_and_results_files(tmp_path):
         mod._load(str(tmp_path / "gone.json"))
     with pytest.raises(SystemExit, match="run kdp-benchmark --out"):
         mod._load(str(tmp_path / "gone"))
+
+
+def test_seed_summary_compares_two_models_over_seeds():
+    """The two-model table: difference of seed means, pairings won, exact permutation p by hand."""
+    mod = _seed_summary_module()
+    # Three seeds each, every one of A above every one of B: 2 of the 20 splits are as extreme.
+    assert mod.permutation_p([0.9, 1.0, 0.95], [0.5, 0.6, 0.55]) == pytest.approx(0.1)
+    assert mod.permutation_p([0.8, 0.6], [0.6, 0.8]) == 1.0
+    # [0.9, 0.7] against [0.8, 0.6]: the splits {0.9,0.8}|{0.7,0.6} and its mirror are more
+    # extreme, {0.9,0.7}|{0.8,0.6} and its mirror as extreme: 4 of 6.
+    assert mod.permutation_p([0.9, 0.7], [0.8, 0.6]) == pytest.approx(4 / 6)
+
+    def result(success):
+        return {"summary": {"InRamp": {"episodes": 10, "success_rate": success, "collision_rate": 0.0}}}
+
+    table = mod.compare([("A", [result(0.9), result(0.7)]), ("B", [result(0.8), result(0.6)])]).splitlines()
+    assert len(table) == 3
+    assert [c.strip() for c in table[2].strip("|").split("|")] == ["InRamp", "+0.100", "3 of 4", "0.67"]
