@@ -36,6 +36,10 @@ def shipped_vs_random(shipped_checkpoint):
 def test_shipped_checkpoint_is_the_documented_model(shipped_vs_random):
     actor, _, _ = shipped_vs_random
     assert actor.name == "kdp" and actor.config.preset == "small" and actor.config.use_moe
+    # docs/results.md, "Expert specialization of the shipped checkpoint": scene routing with the
+    # weak MI term and the ring LiDAR encoder, trained on the round-1 smooth DAgger data.
+    assert actor.config.router_input == "scene" and actor.config.lidar_encoder == "ring"
+    assert actor.config.gamma_mi == 0.1 and actor.config.lambda_balance == 0.01
     assert actor.config.noise_scheduler_type == "DDIM" and actor.config.num_inference_steps == 10
 
 
