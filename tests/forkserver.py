@@ -7,8 +7,9 @@ server imports them once; a run is then a ``fork()`` of it that becomes the cons
 child takes the caller's stdin/stdout/stderr (passed over a Unix socket), working directory,
 environment and argv, and calls the script's entry point exactly as the installed wrapper does
 (``sys.exit(main())``), so argparse, exit codes, tracebacks and atexit handlers are the script's
-own (:func:`run_as_script`). Only third-party libraries are preloaded: ``kdp_lerobot`` reads ``KDP_MAX_EPISODE_STEPS`` when it registers the envs, so it is
-imported fresh in every child, with that child's environment.
+own (:func:`run_as_script`). Only third-party libraries are preloaded: ``kdp_lerobot`` reads
+``KDP_MAX_EPISODE_STEPS`` when it registers the envs, so it is imported fresh in every child,
+with that child's environment.
 
 The caller is a shim with the console script's name (:func:`write_shim`), so shell commands, loops
 included, run unchanged: ``.venv/bin/kdp-train ...`` in a test workspace is the shim. The shim
