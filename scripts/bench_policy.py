@@ -60,9 +60,14 @@ def median_time(fn: Callable[[], object], repeats: int, warmup: int = 2, desc: s
     return statistics.median(times)
 
 
+#: The design docs/policy.md's tables measured: token routing and the linear observation map (the
+#: config defaults until the shipped design became the default; a call's kwargs override it).
+MEASURED_DESIGN = {"router_input": "token", "lidar_encoder": "linear"}
+
+
 def kdp_policy(**kwargs) -> KDPPolicy:
     torch.manual_seed(0)
-    return KDPPolicy(KDPConfig(device="cpu", **features(), **kwargs)).eval()
+    return KDPPolicy(KDPConfig(device="cpu", **features(), **{**MEASURED_DESIGN, **kwargs})).eval()
 
 
 def unet_policy(**kwargs):
@@ -142,9 +147,10 @@ def bench_training(threads: int, quick: bool, giant_steps: int) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     for preset in PRESETS:
-        cfg = KDPConfig(device="cpu", **features(), preset=preset)
+        cfg = KDPConfig(device="cpu", **features(), preset=preset, **MEASURED_DESIGN)
         counts = parameter_counts(cfg)
-        dense = parameter_counts(KDPConfig(device="cpu", **features(), preset=preset, use_moe=False))
+        dense = parameter_counts(KDPConfig(device="cpu", **features(), preset=preset, use_moe=False,
+                                           lidar_encoder="linear"))
         steps = giant_steps if preset == "giant" else (2 if quick else 5)
         speed = "-"
         if steps > 0:

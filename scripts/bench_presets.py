@@ -40,6 +40,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     feats = driving_features()
     rows = ["| preset | (n_emb, n_head, n_layer) | TP (M) | AP (M) | DDPM-100 ms | DDIM-10 ms |", "|---|---|---|---|---|---|"]
+    # The design of docs/results.md's table: token routing, linear observation map (the defaults then).
+    feats = {**feats, "router_input": "token", "lidar_encoder": "linear"}
     for name in args.presets.split(","):
         cfg = KDPConfig(device="cpu", preset=name, **feats)
         counts = parameter_counts(cfg)

@@ -107,7 +107,66 @@ def test_config_defaults_and_presets():
     custom = make_config(preset="custom", n_emb=64, n_head=4, n_layer=2)
     assert (custom.n_emb, custom.n_head, custom.n_layer) == (64, 4, 2)
     assert make_config(preset="small", n_emb=128).n_emb == 128  # agreeing value is fine
-    assert cfg.router_input == "token" and cfg.task_names is None  # routing designs: test_routing_designs.py
+    assert cfg.task_names is None  # routing designs: test_routing_designs.py
+
+
+def test_defaults_train_the_shipped_design():
+    """``--policy.type=kdp`` with no other flag is the shipped checkpoint's design: scene routing,
+    the ring LiDAR encoder, MI 0.1, balance 0.01, lr 3e-4 (docs/results.md measures it)."""
+    import json
+    from pathlib import Path
+
+    shipped = json.loads((Path(__file__).parents[1] / "checkpoints/kdp_small/config.json").read_text())
+    cfg = make_config()
+    for name in ("router_input", "lidar_encoder", "gamma_mi", "lambda_balance", "optimizer_lr", "preset",
+                 "n_experts", "top_k", "horizon", "n_obs_steps", "obs_stride", "n_action_steps"):
+        assert getattr(cfg, name) == shipped[name], name
+    # The defaults resolve by what the policy has: no router without experts, no ring without a LiDAR
+    # of 4k rays; the resolved value is what config.json keeps.
+    assert make_config(use_moe=False).router_input == "token"
+    state_only = KDPConfig(device="cpu", input_features={"observation.state": features()["input_features"]["observation.state"]},
+                           output_features=features()["output_features"])
+    assert state_only.lidar_encoder == "linear"
+    odd = {**features()["input_features"], "observation.environment_state": PolicyFeature(FeatureType.ENV, (30,))}
+    assert KDPConfig(device="cpu", input_features=odd, output_features=features()["output_features"]).lidar_encoder == "linear"
+    late = KDPConfig(device="cpu")  # lerobot-train sets the features after the config is parsed
+    assert late.lidar_encoder is None
+    late.input_features, late.output_features = features()["input_features"], features()["output_features"]
+    late.validate_features()
+    assert late.lidar_encoder == "ring"
+    with pytest.raises(ValueError, match="lidar_encoder is unresolved"):
+        KDPDenoiser(KDPConfig(device="cpu"), 264, 2)
+
+
+@pytest.mark.parametrize("missing", [("router_input", "lidar_encoder"), ("lidar_encoder",)])
+def test_config_saved_before_a_field_loads_as_it_was(tmp_path, missing):
+    """A config.json written before ``router_input`` / ``lidar_encoder`` existed trained token
+    routing and the linear LiDAR map; loading it must not give it today's defaults (scene routing
+    has the same tensor shapes, so LeRobot's non-strict load would take the weights silently)."""
+    import json
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy = KDPPolicy(make_config(router_input="token", lidar_encoder="linear"))
+    policy.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    for name in missing:
+        del saved[name]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    for config in (KDPConfig.from_pretrained(tmp_path), None):
+        loaded = KDPPolicy.from_pretrained(tmp_path, config=config)
+        assert (loaded.config.router_input, loaded.config.lidar_encoder) == ("token", "linear")
+    # lerobot-eval parses with the base class (today's defaults) and hands the config to the
+    # policy, which upgrades it in place before building the model.
+    parsed = PreTrainedConfig.from_pretrained(tmp_path)
+    loaded = KDPPolicy.from_pretrained(tmp_path, config=parsed)
+    assert loaded.config is parsed and (parsed.router_input, parsed.lidar_encoder) == ("token", "linear")
+    for key, value in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    # A field the file holds is never touched, whatever its value.
+    full = tmp_path / "full"
+    KDPPolicy(make_config()).save_pretrained(full)
+    assert KDPPolicy.from_pretrained(full).config.router_input == "scene"
 
 
 @pytest.mark.parametrize(
@@ -284,10 +343,11 @@ def test_preset_shapes(preset):
 
 
 def test_parameter_counts():
-    counts = {p: parameter_counts(make_config(preset=p)) for p in PRESETS}
-    dense = {p: parameter_counts(make_config(preset=p, use_moe=False)) for p in PRESETS}
+    # The paper's counts: diffusion_policy's linear observation map (the ring encoder adds ~0.2 M).
+    counts = {p: parameter_counts(make_config(preset=p, lidar_encoder="linear")) for p in PRESETS}
+    dense = {p: parameter_counts(make_config(preset=p, use_moe=False, lidar_encoder="linear")) for p in PRESETS}
     for p, c in counts.items():
-        cfg = make_config(preset=p)
+        cfg = make_config(preset=p, lidar_encoder="linear")
         expert = 2 * cfg.n_emb * cfg.expert_hidden_dim + cfg.expert_hidden_dim + cfg.n_emb
         assert c["total"] - c["activated"] == cfg.n_layer * (cfg.n_experts - cfg.top_k) * expert
         # Dense twin (FFN width top_k * expert hidden) activates as many parameters, except the router

@@ -112,7 +112,8 @@ def test_v2_checkpoint_actions_unchanged(backend):
 # -------------------------------------------------------------------------------------------------
 def test_config_router_input_defaults_and_validation():
     cfg = KDPConfig(device="cpu", **driving_features())
-    assert cfg.router_input == "token" and cfg.task_names is None and cfg.n_categories == 0
+    assert cfg.router_input == "scene" and cfg.task_names is None and cfg.n_categories == 0  # the shipped design
+    assert KDPConfig(device="cpu", use_moe=False, **driving_features()).router_input == "token"  # no router
     assert ROUTER_INPUTS == ("token", "scene", "token+scene", "task")
     task = KDPConfig(device="cpu", router_input="task", **driving_features())
     assert task.task_names == TASKS and task.n_categories == 3  # spec.TASKS in spec.SCENARIOS order
@@ -144,8 +145,8 @@ def test_category_indices():
         cfg.category_indices({"task_index": torch.tensor([3])}, 1)
     with pytest.raises(ValueError, match="3 task strings for 2 samples"):
         cfg.category_indices({"task": TASKS}, 2)
-    token = KDPConfig(device="cpu", **driving_features())
-    assert token.category_indices({}, 2) is None  # the other designs never need the task
+    scene = KDPConfig(device="cpu", **driving_features())
+    assert scene.category_indices({}, 2) is None  # the other designs never need the task
 
 
 # -------------------------------------------------------------------------------------------------
@@ -282,7 +283,7 @@ def test_kernel_scene_logits_are_checked():
         dec.kernel.denoise(dec.obs_tok, dec.time_tok[0], x)
     with pytest.raises(ValueError, match=r"scene_logits must be a contiguous CPU float32 tensor of shape \(2, 2, 8\)"):
         dec.kernel.denoise(dec.obs_tok, dec.time_tok[0], x, scene_logits=dec.scene_logits[:, :1].contiguous())
-    token = make_policy(noise_scheduler_type="DDIM", num_inference_steps=3)
+    token = make_policy(router_input="token", noise_scheduler_type="DDIM", num_inference_steps=3)
     tdec = token.model.inference.native.prepare(torch.randn(2, 2, cfg.observation_dim), token.model.coefficients())
     assert tdec.scene_logits is None
     with pytest.raises(ValueError, match="routers read no scene"):

@@ -258,6 +258,38 @@ def test_resume_after_an_interrupted_checkpoint_equals_an_uninterrupted_run(tmp_
     assert steps == [1, 2, 3, 4]
 
 
+def test_resume_of_a_run_begun_under_older_defaults_keeps_its_design(tmp_path, one_thread):
+    """A run started when the defaults were token routing and the linear LiDAR map (before those
+    fields existed, so neither its overrides nor its config.json name them) resumes as that design,
+    not today's defaults, and ends where the uninterrupted run ends."""
+    import json
+    import shutil
+
+    from kdp_lerobot.evaluation.checkpoint import point_link
+
+    legacy = {"router_input": "token", "lidar_encoder": "linear"}
+    assert _tiny(tmp_path / "full", "--save-freq", "2", policy=[*TINY, *(f"{k}={v}" for k, v in legacy.items())]) == 0
+    run = tmp_path / "cut"
+    shutil.copytree(tmp_path / "full", run, symlinks=True)
+    ckpts = run / "checkpoints"
+    shutil.rmtree(ckpts / "000004")
+    point_link(ckpts, "last", "000002")
+    folder = ckpts / "000002" / "pretrained_model"
+    for name, drop in (("kdp_train.json", "overrides"), ("config.json", None)):
+        saved = json.loads((folder / name).read_text())
+        for key in legacy:
+            (saved[drop] if drop else saved).pop(key)
+        (folder / name).write_text(json.dumps(saved))
+    assert main(["--resume", "--output-dir", str(run), "--no-progress", "--log-freq", "1"]) == 0
+    config = json.loads((ckpts / "000004" / "pretrained_model" / "config.json").read_text())
+    assert {k: config[k] for k in legacy} == legacy
+    want = _weights(tmp_path / "full" / "checkpoints" / "000004" / "pretrained_model" / "model.safetensors")
+    got = _weights(ckpts / "000004" / "pretrained_model" / "model.safetensors")
+    assert want.keys() == got.keys()
+    for k in want:
+        torch.testing.assert_close(got[k], want[k], atol=1e-6, rtol=0, msg=k)
+
+
 def test_resume_and_init_from_refuse_what_does_not_fit(tmp_path, capsys, one_thread):
     def error(*argv):
         assert main([*argv, "--no-progress"]) == 2

@@ -7,6 +7,8 @@ side by side with these exact names.
 
 from __future__ import annotations
 
+import json
+import os
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -28,6 +30,49 @@ _ACTIVATIONS = ("silu", "gelu", "relu")
 ROUTER_INPUTS = ("token", "scene", "token+scene", "task")
 #: How an observation step's LiDAR enters its memory token (see :attr:`KDPConfig.lidar_encoder`).
 LIDAR_ENCODERS = ("linear", "ring")
+
+
+#: Fields added after the first release whose default is not what a ``config.json`` without them
+#: meant. Every saved config holds all fields of its version, so a file without one of these was
+#: written before the field existed and trained with this value (:func:`upgrade_saved_config`).
+LEGACY_VALUES: dict[str, str] = {"router_input": "token", "lidar_encoder": "linear"}
+
+
+def upgrade_saved_config(config: KDPConfig, saved: dict) -> list[str]:
+    """Give ``config``, parsed from a saved ``config.json`` whose dict is ``saved``, the meaning the
+    file had when it was written: every field of :data:`LEGACY_VALUES` that ``saved`` lacks gets its
+    legacy value (a missing field would otherwise take today's default and load a different model,
+    silently where the tensors have the same shapes). Returns the names of the fields set."""
+    upgraded = [name for name, value in LEGACY_VALUES.items()
+                if name not in saved and getattr(config, name) != value]
+    for name in upgraded:
+        setattr(config, name, LEGACY_VALUES[name])
+    if upgraded:
+        config.__post_init__()  # re-validate the upgraded fields
+    return upgraded
+
+
+def saved_config_dict(pretrained_name_or_path, hub_kwargs: dict) -> dict | None:
+    """The raw ``config.json`` of a checkpoint folder or hub repo; None when it cannot be read (the
+    loading that follows then reports why)."""
+    from huggingface_hub.constants import CONFIG_NAME
+
+    path = str(pretrained_name_or_path)
+    if os.path.isdir(path):
+        file = os.path.join(path, CONFIG_NAME)
+        if not os.path.isfile(file):
+            return None
+    else:
+        from huggingface_hub import hf_hub_download
+
+        keys = ("revision", "cache_dir", "force_download", "proxies", "token", "local_files_only")
+        try:
+            file = hf_hub_download(repo_id=path, filename=CONFIG_NAME,
+                                   **{k: hub_kwargs[k] for k in keys if hub_kwargs.get(k) is not None})
+        except Exception:  # noqa: BLE001 (no hub, no file: LeRobot's own loading says which)
+            return None
+    with open(file) as f:
+        return json.load(f)
 
 
 @PreTrainedConfig.register_subclass("kdp")
@@ -76,13 +121,15 @@ class KDPConfig(PreTrainedConfig):
     #: (docs/environment.md): a policy that sees them can learn to keep braking because it was
     #: braking (the copycat problem of imitation with action history; docs/results.md).
     masked_state_indices: list[int] = field(default_factory=list)
-    #: How each observation step is embedded into its memory token. ``"linear"`` (the default,
-    #: diffusion_policy's): one linear map of state and LiDAR concatenated. ``"ring"``: the LiDAR
-    #: (``observation.environment_state``, rays in bearing order around the car) goes through two
-    #: circular 1-D convolutions first, so a car's outline gives the same features at every bearing
-    #: and the ring has no seam behind the car; a linear map of their feature map (which keeps the
-    #: bearing) plus one of the state make the token. Applies to KDP and Baseline-T alike.
-    lidar_encoder: str = "linear"
+    #: How each observation step is embedded into its memory token. ``"linear"``
+    #: (diffusion_policy's): one linear map of state and LiDAR concatenated. ``"ring"`` (the shipped
+    #: checkpoint's): the LiDAR (``observation.environment_state``, rays in bearing order around the
+    #: car) goes through two circular 1-D convolutions first, so a car's outline gives the same
+    #: features at every bearing and the ring has no seam behind the car; a linear map of their
+    #: feature map (which keeps the bearing) plus one of the state make the token. Applies to KDP and
+    #: Baseline-T alike. None (the default): ``"ring"`` when the observation has a LiDAR whose ray
+    #: count is divisible by 4, else ``"linear"``; resolved once the features are known and saved so.
+    lidar_encoder: str | None = None
     #: Channels of the two circular convolutions of ``lidar_encoder="ring"`` (each halves the rays).
     ring_channels: tuple[int, int] = (16, 32)
 
@@ -137,15 +184,16 @@ class KDPConfig(PreTrainedConfig):
     #: Weight of the load-balancing loss (Switch form N * sum_i f_i * P_i, minimum 1 when balanced).
     lambda_balance: float = 0.01
     #: Weight of the mutual information I(K, E) between knowledge category and expert (maximized).
-    gamma_mi: float = 0.01
+    #: 0.1 is the shipped checkpoint's (docs/results.md: 0.01-0.05 leave the router uniform).
+    gamma_mi: float = 0.1
     #: Batch key holding the knowledge category K of each sample (one task per scenario). Used only by
     #: the training loss, never at inference; when absent, the mutual-information term is zero.
     knowledge_key: str = "task_index"
     #: What each MoE layer's router reads (docs/policy.md, "Routing designs"):
     #:
-    #: * ``"token"`` (default; the shipped checkpoint's): each action token after attention (noisy
-    #:   action, time and observation mixed), per token and per denoising step;
-    #: * ``"scene"``: the scene encoding, the mean of the observation memory tokens
+    #: * ``"token"``: each action token after attention (noisy action, time and observation
+    #:   mixed), per token and per denoising step;
+    #: * ``"scene"`` (the shipped checkpoint's): the scene encoding, the mean of the observation memory tokens
     #:   (``KDPDenoiser.encode_obs``, computed once per decision, shared by all layers; each layer has
     #:   its own router), so a sample is routed once per decision and its k experts serve all its
     #:   action tokens and denoising steps;
@@ -154,7 +202,9 @@ class KDPConfig(PreTrainedConfig):
     #: * ``"task"``: one token router per knowledge category (as Sparse Diffusion Policy's per-task
     #:   routers), chosen by the sample's task. Needs the task at inference (``batch["task"]``, the
     #:   strings of :attr:`task_names`), runs on the module path only (not in the C kernel).
-    router_input: str = "token"
+    #:
+    #: None (the default): ``"scene"`` with ``use_moe``, ``"token"`` (no router) without; saved so.
+    router_input: str | None = None
     #: True: the routers read a stop-gradient copy of their input (token, scene encoding or both), so
     #: the routing terms (MI, balance) and the routing choice train the routers alone and do not
     #: reshape the token and scene features the denoiser shares with them. Training only: inference
@@ -196,7 +246,8 @@ class KDPConfig(PreTrainedConfig):
     # Training presets (used by lerobot-train unless --use_policy_training_preset=false). The batch
     # size (paper: 64) is lerobot-train's --batch_size.
     # ----------------------------------------------------------------------------------------------
-    optimizer_lr: float = 1e-4
+    #: 3e-4, the shipped checkpoint's (LeRobot's diffusion policy uses 1e-4; docs/results.md).
+    optimizer_lr: float = 3e-4
     optimizer_betas: tuple[float, float] = (0.95, 0.999)
     optimizer_eps: float = 1e-8
     #: Weight decay of weight matrices; biases, norms and positional embeddings get none.
@@ -252,11 +303,14 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(
                 f"ffn_activation must be one of {list(_ACTIVATIONS)}. Got {self.ffn_activation!r}."
             )
-        if self.lidar_encoder not in LIDAR_ENCODERS:
-            raise ValueError(f"lidar_encoder must be one of {list(LIDAR_ENCODERS)}. Got {self.lidar_encoder!r}.")
+        if self.lidar_encoder is not None and self.lidar_encoder not in LIDAR_ENCODERS:
+            raise ValueError(f"lidar_encoder must be one of {list(LIDAR_ENCODERS)} or None. Got {self.lidar_encoder!r}.")
+        self._resolve_lidar_encoder()
         self.ring_channels = tuple(self.ring_channels)
         if len(self.ring_channels) != 2 or any(not isinstance(c, int) or c < 1 for c in self.ring_channels):
             raise ValueError(f"ring_channels must be two positive integers. Got {self.ring_channels!r}.")
+        if self.router_input is None:
+            self.router_input = "scene" if self.use_moe else "token"
         if self.router_input not in ROUTER_INPUTS:
             raise ValueError(
                 f"router_input must be one of {list(ROUTER_INPUTS)}. Got {self.router_input!r}."
@@ -311,6 +365,17 @@ class KDPConfig(PreTrainedConfig):
         if self.drop_n_last_frames < 0:
             raise ValueError(f"drop_n_last_frames must be >= 0. Got {self.drop_n_last_frames}.")
 
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs) -> KDPConfig:
+        """LeRobot's loading, read as the file meant when written (:func:`upgrade_saved_config`).
+        ``PreTrainedConfig.from_pretrained`` (what ``lerobot-eval`` calls) parses without it;
+        :meth:`KDPPolicy.from_pretrained` then upgrades that config in place."""
+        config = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        saved = saved_config_dict(pretrained_name_or_path, kwargs)
+        if saved is not None and isinstance(config, KDPConfig):
+            upgrade_saved_config(config, saved)
+        return config
+
     def _resolve_preset(self) -> None:
         """Fill n_emb/n_head/n_layer from ``preset``; refuse values that contradict it."""
         sizes = {"n_emb": self.n_emb, "n_head": self.n_head, "n_layer": self.n_layer}
@@ -349,8 +414,16 @@ class KDPConfig(PreTrainedConfig):
     def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
         return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
 
+    def _resolve_lidar_encoder(self) -> None:
+        """``lidar_encoder=None``: "ring" for a LiDAR of 4k rays, else "linear" (once features are known)."""
+        if self.lidar_encoder is None and self.input_features:
+            lidar = self.env_state_feature
+            ring = lidar is not None and len(lidar.shape) == 1 and lidar.shape[0] % 4 == 0
+            self.lidar_encoder = "ring" if ring else "linear"
+
     def validate_features(self) -> None:
         validate_low_dim_features(self, "KDP")
+        self._resolve_lidar_encoder()
         if self.masked_state_indices:
             state = self.robot_state_feature
             if state is None:

@@ -124,6 +124,9 @@ class KDPDenoiser(nn.Module):
         self.n_memory = 1 + config.n_obs_steps
         # Memory (condition) tokens.
         self.time_emb = DiffusionSinusoidalPosEmb(d)
+        if config.lidar_encoder is None:
+            raise ValueError("config.lidar_encoder is unresolved: call config.validate_features() once its "
+                             "input_features are set (KDPPolicy does).")
         if config.lidar_encoder == "ring":
             # The LiDAR is the last feature of the observation vector (state, then env).
             self.n_rays = config.env_state_feature.shape[0]

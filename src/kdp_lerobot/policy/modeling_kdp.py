@@ -10,6 +10,7 @@ category of a sample (its scenario's ``task_index``). Inference goes through one
 
 # No `from __future__ import annotations`: LeRobot reads `KDPPolicy.__init__`'s `config` annotation
 # at runtime (issubclass check in its generic policy tests), so it must be the class, not a string.
+import logging
 from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -24,7 +25,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
 from .capture import RoutingRecorder
-from .configuration_kdp import KDPConfig
+from .configuration_kdp import KDPConfig, saved_config_dict, upgrade_saved_config
 from .backends import Inference
 from .denoiser import KDPDenoiser
 from .moe import (
@@ -223,6 +224,25 @@ class KDPPolicy(PreTrainedPolicy):
         self._recorder: RoutingRecorder | None = None
         self._queues: dict[str, deque] = {}
         self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config=None, **kwargs):
+        """LeRobot's loading, with the saved ``config.json`` read as what it meant when it was written
+        (:func:`~.configuration_kdp.upgrade_saved_config`): a checkpoint saved before a field existed
+        loads as the model it was, e.g. ``checkpoints/kdp_small_v2`` keeps its token routing and
+        linear LiDAR map. ``config`` (what ``lerobot-eval`` passes) is upgraded in place."""
+        from lerobot.configs.policies import PreTrainedConfig
+
+        saved = saved_config_dict(pretrained_name_or_path, kwargs)
+        if config is None:
+            config = PreTrainedConfig.from_pretrained(
+                pretrained_name_or_path, **{k: v for k, v in kwargs.items() if k != "strict"})
+        if saved is not None and isinstance(config, KDPConfig):
+            upgraded = upgrade_saved_config(config, saved)
+            if upgraded:
+                logging.info("%s was saved before %s existed: loaded with %s", pretrained_name_or_path,
+                             ", ".join(upgraded), {k: getattr(config, k) for k in upgraded})
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     # ---------------------------------------------------------------------------------------------
     def get_optim_params(self) -> list[dict]:

@@ -331,6 +331,19 @@ def _check_same_run(saved: dict, wanted: dict) -> None:
                              f"given {want!r}")
 
 
+def saved_run_config(folder: Path):
+    """The policy config saved in a checkpoint's ``pretrained_model`` folder, read as it was meant
+    when it was written (``kdp``: :func:`~kdp_lerobot.policy.configuration_kdp.upgrade_saved_config`)."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from kdp_lerobot.policy.configuration_kdp import KDPConfig, upgrade_saved_config
+
+    cfg = PreTrainedConfig.from_pretrained(str(folder))
+    if isinstance(cfg, KDPConfig):
+        upgrade_saved_config(cfg, json.loads((folder / "config.json").read_text()))
+    return cfg
+
+
 def load_init_weights(policy, path: str | Path, policy_type: str) -> None:
     """Load a pretrained_model's weights into ``policy``; CheckpointError when the folder is not a
     checkpoint of ``policy_type`` or its tensors do not fit ``policy``'s architecture."""
@@ -392,7 +405,13 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
     if overrides.get("device", "cpu") != "cpu":
         raise ValueError(f"kdp-train runs on the CPU only (got device={overrides['device']!r}); use lerobot-train "
                          "--policy.device=cuda for a GPU")
-    cfg = cfg_cls(**{"push_to_hub": False, **overrides, "device": "cpu"})
+    if resume:
+        # The saved config, not today's defaults: a field whose default changed since the run began
+        # must keep the run's value (the overrides were checked equal to the saved ones above).
+        cfg = saved_run_config(resume_dir / "pretrained_model")
+        cfg.device = "cpu"
+    else:
+        cfg = cfg_cls(**{"push_to_hub": False, **overrides, "device": "cpu"})
     ds, columns = load_columns(repo_id, dataset_root)
     record.update({"frames": int(len(columns["action"])), "episodes": int(ds.meta.total_episodes),
                    "torch_threads": torch.get_num_threads()})
