@@ -58,7 +58,9 @@ def with_backend(policy: KDPPolicy, preference: str, fn):
 
 
 VARIANTS = [
-    {},
+    {},  # the defaults: scene routing, ring encoder
+    {"router_input": "token", "lidar_encoder": "linear"},  # token routing, linear map: the earlier defaults
+    {"router_input": "token"},
     {"use_moe": False},
     {"ffn_activation": "gelu"},
     {"ffn_activation": "relu", "use_moe": False},
@@ -72,6 +74,9 @@ VARIANTS = [
     {"router_input": "token+scene", "n_experts": 4, "top_k": 1},
     {"lidar_encoder": "ring"},  # the encoder runs in torch once per decision; the kernel reads its tokens
     {"lidar_encoder": "ring", "use_moe": False, "ring_channels": (4, 8)},
+    {"shared_expert_hidden_dim": 128, "expert_hidden_dim": 64},  # a shared expert wider than the routed ones
+    {"shared_expert_hidden_dim": 24, "router_input": "token"},  # ... and narrower
+    {"shared_expert_hidden_dim": 40, "router_input": "token+scene", "n_experts": 4, "top_k": 1},
 ]
 
 

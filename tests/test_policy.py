@@ -342,6 +342,26 @@ def test_preset_shapes(preset):
     assert actions.shape == (2, cfg.n_action_steps, ACTION_DIM)
 
 
+def test_shared_expert_config_and_counts():
+    """A shared expert (every token runs it) counts as activated; validation names the problem."""
+    plain = parameter_counts(make_config())
+    shared = parameter_counts(make_config(expert_hidden_dim=128, shared_expert_hidden_dim=256))
+    d, layers = 128, 4
+    ffn = 2 * d * 256 + 256 + d  # the shared expert: as wide as one routed expert of the default size
+    narrow_expert = 2 * d * 128 + 128 + d
+    assert shared["total"] - shared["activated"] == layers * 6 * narrow_expert  # 6 unused routed experts
+    # Shared + 2 narrow experts activate Baseline-T's dense block, plus the router and two more output biases.
+    dense = parameter_counts(make_config(use_moe=False))
+    assert shared["activated"] - dense["total"] == layers * (d * 8 + 2 * d)
+    assert plain["total"] - shared["total"] == layers * (8 * (2 * d * 256 + 256 + d) - 8 * narrow_expert - ffn)
+    for value, message in [(-1, "shared_expert_hidden_dim must be an integer >= 0"),
+                           (True, "shared_expert_hidden_dim must be an integer >= 0")]:
+        with pytest.raises(ValueError, match=message):
+            make_config(shared_expert_hidden_dim=value)
+    with pytest.raises(ValueError, match="shared_expert_hidden_dim > 0 needs use_moe=True"):
+        make_config(use_moe=False, shared_expert_hidden_dim=64)
+
+
 def test_parameter_counts():
     # The paper's counts: diffusion_policy's linear observation map (the ring encoder adds ~0.2 M).
     counts = {p: parameter_counts(make_config(preset=p, lidar_encoder="linear")) for p in PRESETS}

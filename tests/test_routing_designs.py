@@ -152,18 +152,19 @@ def test_category_indices():
 # -------------------------------------------------------------------------------------------------
 # The MoE layer of each design against its reference loop.
 # -------------------------------------------------------------------------------------------------
-def _moe(router_input: str, d: int = 32, n: int = 8, k: int = 2, seed: int = 0) -> SparseMoE:
+def _moe(router_input: str, d: int = 32, n: int = 8, k: int = 2, seed: int = 0, shared: int = 0) -> SparseMoE:
     torch.manual_seed(seed)
-    moe = SparseMoE(d, 2 * d, n, k, router_input=router_input, n_categories=3)
+    moe = SparseMoE(d, 2 * d, n, k, router_input=router_input, n_categories=3, shared_hidden=shared)
     with torch.no_grad():
         for p in moe.parameters():
             p.normal_(0, 0.3)
     return moe
 
 
+@pytest.mark.parametrize("shared", [0, 48], ids=["routed", "shared_expert"])
 @pytest.mark.parametrize("router_input", ROUTER_INPUTS)
-def test_moe_design_matches_reference(router_input):
-    moe = _moe(router_input)
+def test_moe_design_matches_reference(router_input, shared):
+    moe = _moe(router_input, shared=shared)
     x = torch.randn(3, 8, 32, requires_grad=True)
     scene = torch.randn(3, 32, requires_grad=True)
     category = torch.tensor([2, 0, 2])

@@ -178,6 +178,11 @@ class KDPConfig(PreTrainedConfig):
     top_k: int = 2
     #: Hidden width of one expert. None: 2 * n_emb (the authors' choice).
     expert_hidden_dim: int | None = None
+    #: Hidden width of a shared expert that every token runs beside its k routed ones (DeepSeekMoE's
+    #: shared expert: knowledge common to all scenarios lives there once, the routed experts keep
+    #: what differs). 0 (the default): none, the paper's MoE. With ``expert_hidden_dim = n_emb`` and
+    #: this at ``2 * n_emb`` a token activates as many FFN parameters as Baseline-T's dense block.
+    shared_expert_hidden_dim: int = 0
     #: Activation inside experts / the dense FFN: "silu" (default; Mixtral's choice and 3-4x cheaper
     #: than erf-GELU on a CPU at a handful of tokens), "gelu" (diffusion_policy's) or "relu".
     ffn_activation: str = "silu"
@@ -299,6 +304,11 @@ class KDPConfig(PreTrainedConfig):
             self.expert_hidden_dim = 2 * self.n_emb
         if self.expert_hidden_dim <= 0:
             raise ValueError(f"expert_hidden_dim must be positive. Got {self.expert_hidden_dim}.")
+        if isinstance(self.shared_expert_hidden_dim, bool) or not isinstance(self.shared_expert_hidden_dim, int) \
+                or self.shared_expert_hidden_dim < 0:
+            raise ValueError(f"shared_expert_hidden_dim must be an integer >= 0. Got {self.shared_expert_hidden_dim!r}.")
+        if self.shared_expert_hidden_dim and not self.use_moe:
+            raise ValueError("shared_expert_hidden_dim > 0 needs use_moe=True (the dense FFN is shared already).")
         if self.ffn_activation not in _ACTIVATIONS:
             raise ValueError(
                 f"ffn_activation must be one of {list(_ACTIVATIONS)}. Got {self.ffn_activation!r}."

@@ -96,7 +96,7 @@ class DecoderLayer(nn.Module):
             self.ffn = SparseMoE(
                 d, config.expert_hidden_dim, config.n_experts, config.top_k, config.ffn_activation,
                 router_input=config.router_input, n_categories=config.n_categories,
-                detach_input=config.router_detach,
+                detach_input=config.router_detach, shared_hidden=config.shared_expert_hidden_dim,
             )
         else:
             # Baseline-T: one dense block as wide as the k experts a token activates.

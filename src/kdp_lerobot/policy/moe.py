@@ -1,7 +1,10 @@
 """Sparse Mixture-of-Experts feed-forward block (Mixtral-style top-k routing) and its dense twin.
 
 Routing, per token x:  g = softmax(x W_r) over N experts,  S = top-k(g),  g~ = g|S / sum(g|S),
-y = sum_{i in S} g~_i E_i(x),  E_i(x) = W2_i act(W1_i x + b1_i) + b2_i.
+y = sum_{i in S} g~_i E_i(x),  E_i(x) = W2_i act(W1_i x + b1_i) + b2_i;  with a shared expert
+(``shared_hidden`` > 0, DeepSeekMoE's "shared expert isolation") y += E_s(x), a dense FFN every token
+runs, so knowledge all scenarios use (following a car, braking to a stop) need not be learned by
+every routed expert again.
 
 Implementations of the same function, one per use:
 
@@ -63,7 +66,8 @@ class SparseMoE(nn.Module):
     ``n_categories``: the categories of the ``"task"`` design (one router each)."""
 
     def __init__(self, dim: int, hidden: int, n_experts: int, top_k: int, activation: str = "silu",
-                 router_input: str = "token", n_categories: int = 0, detach_input: bool = False):
+                 router_input: str = "token", n_categories: int = 0, detach_input: bool = False,
+                 shared_hidden: int = 0):
         super().__init__()
         # True: the routers read their input through a stop-gradient (KDPConfig.router_detach).
         self.detach_input = detach_input
@@ -88,6 +92,8 @@ class SparseMoE(nn.Module):
         self.b1 = nn.Parameter(torch.zeros(n_experts, hidden))
         self.w2 = nn.Parameter(torch.empty(n_experts, hidden, dim))
         self.b2 = nn.Parameter(torch.zeros(n_experts, dim))
+        # The shared expert, outside the routing (no gate): every token runs it.
+        self.shared = DenseFFN(dim, shared_hidden, activation) if shared_hidden > 0 else None
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -95,10 +101,11 @@ class SparseMoE(nn.Module):
         routers = [getattr(self, n).weight for n in ("router", "scene_router") if hasattr(self, n)]
         if hasattr(self, "task_router"):
             routers.append(self.task_router)
-        for w in (self.w1, self.w2, *routers):
+        shared = [self.shared.fc1.weight, self.shared.fc2.weight] if self.shared is not None else []
+        for w in (self.w1, self.w2, *routers, *shared):
             nn.init.normal_(w, mean=0.0, std=0.02)
-        nn.init.zeros_(self.b1)
-        nn.init.zeros_(self.b2)
+        for b in (self.b1, self.b2, *([self.shared.fc1.bias, self.shared.fc2.bias] if shared else [])):
+            nn.init.zeros_(b)
 
     def expert_parameter_count(self) -> int:
         """Parameters of one expert (what top-k routing leaves inactive per unused expert)."""
@@ -160,6 +167,8 @@ class SparseMoE(nn.Module):
             # Per sample ("scene"): each sample's k experts serve all its tokens.
             idx, w = (t.reshape(-1, self.top_k) for t in routing.per_token(x.shape[0], x.shape[1]))
         y = self._dispatch(x2d, idx, w.to(x.dtype))
+        if self.shared is not None:
+            y = y + self.shared(x2d)[0]
         return y.view(*lead, self.dim), RouterOutput(
             probs=routing.probs.view(*out_lead, self.n_experts),
             topk_idx=routing.topk_idx.view(*out_lead, self.top_k),
@@ -208,6 +217,9 @@ class SparseMoE(nn.Module):
             for w, e in zip(weights, experts.tolist(), strict=True):
                 h = self.act(x2d[t] @ self.w1[e] + self.b1[e])
                 out[t] += w * (h @ self.w2[e] + self.b2[e])
+            if self.shared is not None:
+                h = self.act(x2d[t] @ self.shared.fc1.weight.T + self.shared.fc1.bias)
+                out[t] += h @ self.shared.fc2.weight.T + self.shared.fc2.bias
         return out.view_as(x)
 
 

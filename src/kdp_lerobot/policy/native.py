@@ -85,7 +85,7 @@ class Weight:
     comes from (attribute path on the denoiser, or on a decoder layer), its shape in the symbols of
     :data:`DIMS` (``"3d"`` = 3 * d, ``"d+A"`` = d + A), whether it is the transpose of that
     parameter ([out, in] -> [in, out]), and for which feed-forward kind it exists (``"moe"`` /
-    ``"dense"``; else always). Absent: NULL."""
+    ``"dense"``; ``"shared"``: a MoE with a shared expert; else always). Absent: NULL."""
 
     name: str
     source: str
@@ -110,6 +110,7 @@ DIMS: dict[str, Callable[[Any, int, int], int]] = {
     "act": lambda c, a, b: ACTIVATIONS.index(c.ffn_activation),
     "moe": lambda c, a, b: int(c.use_moe),
     "route": lambda c, a, b: list(ROUTES).index(c.router_input) if c.use_moe else 0,
+    "shid": lambda c, a, b: c.shared_expert_hidden_dim if c.use_moe else 0,  # 0: no shared expert
 }
 GLOBAL_WEIGHTS = (
     Weight("in_t", "input_emb.weight", ("A", "d"), transpose=True),
@@ -146,6 +147,10 @@ LAYER_WEIGHTS = (
     Weight("fc1_b", "ffn.fc1.bias", ("hid",), only="dense"),
     Weight("fc2_t", "ffn.fc2.weight", ("hid", "d"), transpose=True, only="dense"),
     Weight("fc2_b", "ffn.fc2.bias", ("d",), only="dense"),
+    Weight("sh1_t", "ffn.shared.fc1.weight", ("d", "shid"), transpose=True, only="shared"),
+    Weight("sh1_b", "ffn.shared.fc1.bias", ("shid",), only="shared"),
+    Weight("sh2_t", "ffn.shared.fc2.weight", ("shid", "d"), transpose=True, only="shared"),
+    Weight("sh2_b", "ffn.shared.fc2.bias", ("d",), only="shared"),
 )
 #: Per-step scheduler coefficients (enum C_*), from :class:`StepCoefficients` (see :func:`coefficient_table`).
 COEFFICIENTS = ("sqrt_one_minus_abar", "sqrt_abar", "c_x0", "c_x", "c_eps", "sigma", "draw", "clip", "pred_sample")
@@ -231,10 +236,10 @@ def _tensor(entry: Weight, owner: nn.Module, dims: dict[str, int]) -> Tensor:
 
 def pack(net: nn.Module, dims: dict[str, int]) -> list[Tensor | None]:
     """The denoiser's weights in the table's order: globals, then each layer's (None where absent)."""
-    kind = "moe" if dims["moe"] else "dense"
+    kinds = {None, "moe" if dims["moe"] else "dense"} | ({"shared"} if dims["shid"] else set())
     out: list[Tensor | None] = [_tensor(w, net, dims) for w in GLOBAL_WEIGHTS]
     for layer in net.layers:
-        out += [_tensor(w, layer, dims) if w.only in (None, kind) else None for w in LAYER_WEIGHTS]
+        out += [_tensor(w, layer, dims) if w.only in kinds else None for w in LAYER_WEIGHTS]
     return out
 
 

@@ -164,11 +164,12 @@ static void softmax_inplace(float *v, int64_t n, int64_t stride) {
 
 /* Workspace floats for these dims (the caller allocates them; ints are stored in floats' place). */
 int64_t kdp_workspace_floats(const int64_t *dims) {
-    const int64_t R = dims[D_B] * dims[D_H], d = dims[D_D], hid = dims[D_HID], M = dims[D_M];
+    const int64_t R = dims[D_B] * dims[D_H], d = dims[D_D], M = dims[D_M];
+    const int64_t hid = dims[D_HID] > dims[D_SHID] ? dims[D_HID] : dims[D_SHID]; /* experts' or shared */
     const int64_t N = dims[D_N], k = dims[D_K], L = dims[D_L];
     const int64_t srow = dims[D_H] > M ? dims[D_H] : M;
     /* x, y, q, att, gathered rows, expert output: R*d each; qkv 3*R*d; hidden R*hid; score row;
-       router logits R*N; top-k weights and indices 2*R*k; members N*R; counts N; prediction R*A;
+       (the wider of an expert's and the shared expert's); router logits R*N; top-k weights and indices 2*R*k; members N*R; counts N; prediction R*A;
        memory keys/values of the observation tokens L*B*(M-1)*2d and of the time token L*2d. */
     return 9 * R * d + R * hid + srow + R * N + 2 * R * k + N * R + N + R * dims[D_A] +
            L * dims[D_B] * (M - 1) * 2 * d + L * 2 * d;
@@ -182,7 +183,8 @@ typedef struct {
 } Work;
 
 static Work carve(const int64_t *dims, float *w) {
-    const int64_t R = dims[D_B] * dims[D_H], d = dims[D_D], hid = dims[D_HID], M = dims[D_M];
+    const int64_t R = dims[D_B] * dims[D_H], d = dims[D_D], M = dims[D_M];
+    const int64_t hid = dims[D_HID] > dims[D_SHID] ? dims[D_HID] : dims[D_SHID];
     const int64_t N = dims[D_N], k = dims[D_K], L = dims[D_L];
     const int64_t srow = dims[D_H] > M ? dims[D_H] : M;
     Work s;
@@ -348,6 +350,11 @@ static void denoise(const int64_t *dims, const float *const *w, const float *sam
         layer_norm(s->x, R, d, p[L_LN3_W], p[L_LN3_B], s->y);
         if (dims[D_MOE]) {
             moe(dims, p, l, s, capture);
+            if (dims[D_SHID]) { /* the shared expert: every token, no gate (y is still ln3's output) */
+                linear(s->y, R, d, p[L_SH1_T], dims[D_SHID], p[L_SH1_B], s->hbuf, 0);
+                activation(s->hbuf, R * dims[D_SHID], dims[D_ACT]);
+                linear(s->hbuf, R, dims[D_SHID], p[L_SH2_T], d, p[L_SH2_B], s->x, 1);
+            }
         } else {
             linear(s->y, R, d, p[L_FC1_T], hid, p[L_FC1_B], s->hbuf, 0);
             activation(s->hbuf, R * hid, dims[D_ACT]);
