@@ -8,6 +8,7 @@ import signal
 import subprocess
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -229,36 +230,46 @@ def _snapshot(root: Path) -> dict[str, bytes]:
     return {os.fspath(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def _run_and_signal(tmp_path: Path, root: Path, pause: str, signals: list[tuple[int, str]], *args: str):
-    """Start kdp-record with the test pause at ``pause``, wait until it is there, send each signal and
-    wait for the recorder's log line acknowledging it, then let it go on. Returns (exit code, stdout, stderr)."""
+@contextmanager
+def _paused_kdp_record(tmp_path: Path, pause: str, *args: str, cwd: Path | None = None):
+    """kdp-record ``args`` with the test pause at ``pause`` (stdout and stderr in ``tmp_path``), yielded
+    once it is paused there as (process, wait_for, marker): ``wait_for(ready, what)`` polls ``ready``
+    and fails if the run exits or hangs first; deleting ``marker`` lets the run go on. Killed on
+    leaving if still running."""
     marker, out, err = tmp_path / "paused", tmp_path / "stdout", tmp_path / "stderr"
     env = cli_environment(KDP_RECORD_TEST_PAUSE=pause, KDP_RECORD_TEST_MARKER=str(marker))
-    cmd = [os.fspath(console_script("kdp-record")), "--root", os.fspath(root), "--scenarios", "InRamp", "--keep-failed",
-           "--max-episode-steps", str(STEPS), "--no-progress", *args]
     with out.open("w") as fo, err.open("w") as fe:
-        proc = subprocess.Popen(cmd, env=env, stdout=fo, stderr=fe)
+        proc = subprocess.Popen([os.fspath(console_script("kdp-record")), *args], cwd=cwd, env=env, stdout=fo, stderr=fe)
+        deadline = time.monotonic() + HANG
+
+        def wait_for(ready, what):
+            while not ready():
+                assert proc.poll() is None, f"kdp-record exited ({proc.returncode}) before {what}:\n{err.read_text()}"
+                assert time.monotonic() < deadline, f"kdp-record hangs before {what}:\n{err.read_text()}"
+                time.sleep(0.05)
+
         try:
-            deadline = time.monotonic() + HANG
-
-            def wait_for(ready, what):
-                while not ready():
-                    assert proc.poll() is None, f"kdp-record exited ({proc.returncode}) before {what}:\n{err.read_text()}"
-                    assert time.monotonic() < deadline, f"kdp-record hangs before {what}:\n{err.read_text()}"
-                    time.sleep(0.05)
-
             wait_for(marker.exists, f"pausing at {pause}")
-            for signum, ack in signals:
-                seen = err.read_text().count(ack)
-                proc.send_signal(signum)
-                wait_for(lambda: err.read_text().count(ack) > seen, f"acknowledging {signal.Signals(signum).name}")
-            marker.unlink(missing_ok=True)
-            proc.wait(timeout=HANG)
+            yield proc, wait_for, marker
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    return proc.returncode, out.read_text(), err.read_text()
+
+
+def _run_and_signal(tmp_path: Path, root: Path, pause: str, signals: list[tuple[int, str]], *args: str):
+    """Start kdp-record with the test pause at ``pause``, wait until it is there, send each signal and
+    wait for the recorder's log line acknowledging it, then let it go on. Returns (exit code, stdout, stderr)."""
+    err = tmp_path / "stderr"
+    with _paused_kdp_record(tmp_path, pause, "--root", os.fspath(root), "--scenarios", "InRamp", "--keep-failed",
+                            "--max-episode-steps", str(STEPS), "--no-progress", *args) as (proc, wait_for, marker):
+        for signum, ack in signals:
+            seen = err.read_text().count(ack)
+            proc.send_signal(signum)
+            wait_for(lambda: err.read_text().count(ack) > seen, f"acknowledging {signal.Signals(signum).name}")
+        marker.unlink(missing_ok=True)
+        proc.wait(timeout=HANG)
+    return proc.returncode, (tmp_path / "stdout").read_text(), err.read_text()
 
 
 def _processes_working_in(folder: Path) -> list[int]:
@@ -276,24 +287,18 @@ def _processes_working_in(folder: Path) -> list[int]:
 def test_killed_kdp_record_leaves_no_process_behind(tmp_path):
     """SIGKILL to kdp-record, as a hang guard sends it: nothing of the run keeps running (through the
     fork server, the shim's forked run is killed with the shim)."""
-    cwd, marker = tmp_path / "run", tmp_path / "paused"
+    cwd = tmp_path / "run"
     cwd.mkdir()
-    env = cli_environment(KDP_RECORD_TEST_PAUSE="rollout", KDP_RECORD_TEST_MARKER=str(marker))
-    proc = subprocess.Popen([os.fspath(console_script("kdp-record")), "--root", "data/kdp", "--scenarios", "InRamp",
-                             "--episodes", "1", "--no-progress"], cwd=cwd, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + HANG
-    while not marker.exists():
-        assert proc.poll() is None, f"kdp-record exited ({proc.returncode}) before pausing:\n{proc.stderr.read()}"
-        assert time.monotonic() < deadline, "kdp-record hangs before pausing"
-        time.sleep(0.05)
-    assert _processes_working_in(cwd), "the paused run is not found by its working directory"
-    proc.kill()
-    proc.wait()
-    while (left := _processes_working_in(cwd)) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not left, f"processes of the killed run still running: {left}"
-    marker.unlink()
+    with _paused_kdp_record(tmp_path, "rollout", "--root", "data/kdp", "--scenarios", "InRamp", "--episodes", "1",
+                            "--no-progress", cwd=cwd) as (proc, _, marker):
+        assert _processes_working_in(cwd), "the paused run is not found by its working directory"
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + HANG
+        while (left := _processes_working_in(cwd)) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not left, f"processes of the killed run still running: {left}"
+        marker.unlink()
 
 
 @pytest.mark.parametrize("pause", ["rollout:2", "add_frame:2"])
