@@ -38,6 +38,8 @@ from .moe import (
 )
 from .sampling import Generators, StepCoefficients, randn, schedule_coefficients
 
+logger = logging.getLogger(__name__)
+
 
 def make_noise_scheduler(config: KDPConfig) -> DDPMScheduler | DDIMScheduler:
     cls = {"DDPM": DDPMScheduler, "DDIM": DDIMScheduler}[config.noise_scheduler_type]
@@ -240,7 +242,7 @@ class KDPPolicy(PreTrainedPolicy):
         if saved is not None and isinstance(config, KDPConfig):
             upgraded = upgrade_saved_config(config, saved)
             if upgraded:
-                logging.info("%s was saved before %s existed: loaded with %s", pretrained_name_or_path,
+                logger.info("%s was saved before %s existed: loaded with %s", pretrained_name_or_path,
                              ", ".join(upgraded), {k: getattr(config, k) for k in upgraded})
         return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 

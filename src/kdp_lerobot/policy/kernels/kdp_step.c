@@ -168,9 +168,10 @@ int64_t kdp_workspace_floats(const int64_t *dims) {
     const int64_t hid = dims[D_HID] > dims[D_SHID] ? dims[D_HID] : dims[D_SHID]; /* experts' or shared */
     const int64_t N = dims[D_N], k = dims[D_K], L = dims[D_L];
     const int64_t srow = dims[D_H] > M ? dims[D_H] : M;
-    /* x, y, q, att, gathered rows, expert output: R*d each; qkv 3*R*d; hidden R*hid; score row;
-       (the wider of an expert's and the shared expert's); router logits R*N; top-k weights and indices 2*R*k; members N*R; counts N; prediction R*A;
-       memory keys/values of the observation tokens L*B*(M-1)*2d and of the time token L*2d. */
+    /* x, y, q, att, gathered rows, expert output: R*d each; qkv 3*R*d; hidden R*hid (the wider of
+       a routed and the shared expert); score row; router logits R*N; top-k weights and indices
+       2*R*k; members N*R; counts N; prediction R*A; memory keys/values of the observation tokens
+       L*B*(M-1)*2d and of the time token L*2d. */
     return 9 * R * d + R * hid + srow + R * N + 2 * R * k + N * R + N + R * dims[D_A] +
            L * dims[D_B] * (M - 1) * 2 * d + L * 2 * d;
 }
