@@ -149,8 +149,7 @@ def bench_training(threads: int, quick: bool, giant_steps: int) -> list[str]:
     for preset in PRESETS:
         cfg = KDPConfig(device="cpu", **features(), preset=preset, **MEASURED_DESIGN)
         counts = parameter_counts(cfg)
-        dense = parameter_counts(KDPConfig(device="cpu", **features(), preset=preset, use_moe=False,
-                                           lidar_encoder="linear"))
+        dense = parameter_counts(KDPConfig(device="cpu", **features(), preset=preset, use_moe=False, **MEASURED_DESIGN))
         steps = giant_steps if preset == "giant" else (2 if quick else 5)
         speed = "-"
         if steps > 0:

@@ -101,10 +101,10 @@ class SparseMoE(nn.Module):
         routers = [getattr(self, n).weight for n in ("router", "scene_router") if hasattr(self, n)]
         if hasattr(self, "task_router"):
             routers.append(self.task_router)
-        shared = [self.shared.fc1.weight, self.shared.fc2.weight] if self.shared is not None else []
-        for w in (self.w1, self.w2, *routers, *shared):
+        shared = [] if self.shared is None else [self.shared.fc1, self.shared.fc2]
+        for w in (self.w1, self.w2, *routers, *(layer.weight for layer in shared)):
             nn.init.normal_(w, mean=0.0, std=0.02)
-        for b in (self.b1, self.b2, *([self.shared.fc1.bias, self.shared.fc2.bias] if shared else [])):
+        for b in (self.b1, self.b2, *(layer.bias for layer in shared)):
             nn.init.zeros_(b)
 
     def expert_parameter_count(self) -> int:

@@ -331,19 +331,6 @@ def _check_same_run(saved: dict, wanted: dict) -> None:
                              f"given {want!r}")
 
 
-def saved_run_config(folder: Path):
-    """The policy config saved in a checkpoint's ``pretrained_model`` folder, read as it was meant
-    when it was written (``kdp``: :func:`~kdp_lerobot.policy.configuration_kdp.upgrade_saved_config`)."""
-    from lerobot.configs.policies import PreTrainedConfig
-
-    from kdp_lerobot.policy.configuration_kdp import KDPConfig, upgrade_saved_config
-
-    cfg = PreTrainedConfig.from_pretrained(str(folder))
-    if isinstance(cfg, KDPConfig):
-        upgrade_saved_config(cfg, json.loads((folder / "config.json").read_text()))
-    return cfg
-
-
 def load_init_weights(policy, path: str | Path, policy_type: str) -> None:
     """Load a pretrained_model's weights into ``policy``; CheckpointError when the folder is not a
     checkpoint of ``policy_type`` or its tensors do not fit ``policy``'s architecture."""
@@ -407,8 +394,9 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
                          "--policy.device=cuda for a GPU")
     if resume:
         # The saved config, not today's defaults: a field whose default changed since the run began
-        # must keep the run's value (the overrides were checked equal to the saved ones above).
-        cfg = saved_run_config(resume_dir / "pretrained_model")
+        # keeps the run's value (KDPConfig.from_pretrained reads an older config.json as it was
+        # meant; the overrides were checked equal to the saved ones above).
+        cfg = cfg_cls.from_pretrained(str(resume_dir / "pretrained_model"))
         cfg.device = "cpu"
     else:
         cfg = cfg_cls(**{"push_to_hub": False, **overrides, "device": "cpu"})
