@@ -200,6 +200,9 @@ def test_sampler_flags_on_a_policy_without_a_sampler(checkpoint_copy, capsys):
     cfg.pop("noise_scheduler_type")
     (checkpoint_copy / "config.json").write_text(json.dumps(cfg))
     assert "has no diffusion sampler" in _benchmark_error(checkpoint_copy, capsys, "--noise-scheduler", "DDIM")
+    _edit_config(checkpoint_copy, type="diffusion")
+    err = _benchmark_error(checkpoint_copy, capsys, "--sampler-noise", "episode")
+    assert "--sampler-noise: a 'diffusion' policy has no sampler_noise setting (kdp only)" in err
 
 
 # -- datasets ------------------------------------------------------------------------------------

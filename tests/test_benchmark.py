@@ -125,6 +125,20 @@ def test_sampling_policy_episodes_do_not_depend_on_batching(shipped_checkpoint):
     assert [e["reward"] for e in other["episodes"]] != [e["reward"] for e in three["episodes"]]
 
 
+def test_episode_noise_from_the_command_line(shipped_checkpoint, tmp_path, capsys):
+    """kdp-benchmark --sampler-noise episode: the checkpoint's sampler replays each episode's first
+    draws; its episodes still depend only on their seeds."""
+    actor = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDPM", 5, sampler_noise="episode")
+    assert actor.config.sampler_noise == "episode" and actor.policy.config.sampler_noise == "episode"
+    one = bm.benchmark(actor, ["Roundabout"], 2, batch_envs=1, progress=False, max_episode_steps=8)
+    two = bm.benchmark(actor, ["Roundabout"], 2, batch_envs=2, progress=False, max_episode_steps=8)
+    assert [e["reward"] for e in one["episodes"]] == pytest.approx([e["reward"] for e in two["episodes"]], rel=1e-5)
+    assert bm.main(["--policy", str(shipped_checkpoint), "--scenarios", "InRamp", "--episodes", "1",
+                    "--max-episode-steps", "3", "--sampler-noise", "episode", "--no-progress",
+                    "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "results.json").read_text())["summary"]["InRamp"]["episodes"] == 1
+
+
 def test_policy_actor_passes_each_envs_task_string(shipped_checkpoint, tmp_path):
     """The task routing design reads the task string at inference; kdp-benchmark (and kdp-analyze,
     DAgger recording) pass each env's, as lerobot-eval does. Without it such a checkpoint failed."""

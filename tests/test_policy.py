@@ -768,3 +768,52 @@ def test_one_generator_per_sample_makes_samples_independent_of_the_batch(backend
         torch.testing.assert_close(ours, ref, rtol=0, atol=1e-4)
     finally:
         model.inference.preference = previous
+
+
+@pytest.mark.parametrize("backend", ["module", "native"])
+def test_episode_noise_replays_the_first_decisions_draws(backend):
+    """sampler_noise="episode": every decision until reset() replays the first one's draws (DDPM
+    draws at every step, so all of them are replayed), per sample; the caller's generators are not
+    advanced; reset() lets the next episode draw again; "fresh" draws anew at each decision."""
+    from kdp_lerobot.policy import native
+
+    if backend == "native" and not native.available():
+        pytest.skip("no C compiler")
+    torch.manual_seed(0)
+    policy = KDPPolicy(make_config(noise_scheduler_type="DDPM", num_inference_steps=5, sampler_noise="episode")).eval()
+    policy.model.inference.preference = backend
+    obs, other = raw_observation(b=3), raw_observation(b=3, seed=1)
+
+    def gens(*seeds):
+        return [torch.Generator().manual_seed(s) for s in seeds]
+
+    policy.reset()
+    g = gens(5, 6, 7)
+    first = policy.select_action(obs, generator=g)
+    # the same history ([obs, obs] after either call) gets the same plan, whatever generator comes
+    torch.testing.assert_close(policy.select_action(obs, generator=gens(8, 9, 10)), first, rtol=0, atol=0)
+    assert torch.equal(torch.randn(4, generator=g[0]), torch.randn(4, generator=torch.Generator().manual_seed(5)))
+    assert not torch.allclose(policy.select_action(other, generator=g), first)  # it still sees the scene
+    policy.reset()
+    assert not torch.allclose(policy.select_action(obs, generator=gens(8, 9, 10)), first)
+    policy.reset()
+    torch.testing.assert_close(policy.select_action(obs, generator=gens(5, 6, 7)), first, rtol=0, atol=0)
+    policy.reset()  # per sample: sample 1 alone with its generator decides as in the batch
+    torch.testing.assert_close(policy.select_action({k: v[1:2] for k, v in obs.items()}, generator=gens(6)),
+                               first[1:2], rtol=0, atol=1e-6)
+    # no generator (lerobot-eval): the episode's noise comes from torch's global generator
+    policy.reset()
+    torch.manual_seed(1)
+    unseeded = policy.select_action(obs)
+    torch.testing.assert_close(policy.select_action(obs), unseeded, rtol=0, atol=0)
+    policy.reset()
+    torch.manual_seed(1)
+    torch.testing.assert_close(policy.select_action(obs), unseeded, rtol=0, atol=0)
+    # "fresh" (the default) draws anew: the same history, the same generators, another plan
+    policy.config.sampler_noise = "fresh"
+    policy.reset()
+    g = gens(5, 6, 7)
+    torch.testing.assert_close(policy.select_action(obs, generator=g), first, rtol=0, atol=1e-6)
+    assert not torch.allclose(policy.select_action(obs, generator=g), first)
+    with pytest.raises(ValueError, match="sampler_noise must be one of"):
+        make_config(sampler_noise="per_step")

@@ -135,8 +135,10 @@ class PolicyActor:
 
 
 def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | None = None,
-                      num_inference_steps: int | None = None, require_type: str | None = None) -> PolicyActor:
-    """A checkpoint directory as an actor, with the sampler overrides the CLIs offer.
+                      num_inference_steps: int | None = None, require_type: str | None = None,
+                      sampler_noise: str | None = None) -> PolicyActor:
+    """A checkpoint directory as an actor, with the sampler overrides the CLIs offer
+    (``sampler_noise``: kdp only, see ``KDPConfig.sampler_noise``).
 
     Raises :class:`~kdp_lerobot.evaluation.checkpoint.CheckpointError` (a ``ValueError``) naming the
     problem when the folder is not a pretrained_model that fits the driving env.
@@ -153,6 +155,10 @@ def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | Non
         if "num_inference_steps" not in config:
             raise ValueError(f"--num-inference-steps: a {config['type']!r} policy has no diffusion sampler")
         overrides["num_inference_steps"] = num_inference_steps
+    if sampler_noise:
+        if config["type"] != "kdp":
+            raise ValueError(f"--sampler-noise: a {config['type']!r} policy has no sampler_noise setting (kdp only)")
+        overrides["sampler_noise"] = sampler_noise
     from draccus.utils import ParsingError
 
     try:
@@ -294,6 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the scenarios' time limits")
     p.add_argument("--noise-scheduler", choices=["DDPM", "DDIM"], default=None, help="kdp/diffusion: sampler")
     p.add_argument("--num-inference-steps", type=int, default=None, help="kdp/diffusion: denoising steps")
+    p.add_argument("--sampler-noise", choices=["fresh", "episode"], default=None,
+                   help="kdp: fresh noise at every decision, or the episode's first draws replayed (default: the checkpoint's)")
     p.add_argument("--out", default=None, help="directory for results.json and results.md")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -309,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
         elif args.policy == "rpid":
             actor = RPIDActor()
         else:
-            actor = load_policy_actor(args.policy, args.device, args.noise_scheduler, args.num_inference_steps)
+            actor = load_policy_actor(args.policy, args.device, args.noise_scheduler, args.num_inference_steps,
+                                      sampler_noise=args.sampler_noise)
         result = benchmark(actor, scenarios, args.episodes, args.seed, args.batch_envs, not args.no_progress,
                            args.max_episode_steps)
     except ValueError as err:

@@ -30,6 +30,8 @@ _ACTIVATIONS = ("silu", "gelu", "relu")
 ROUTER_INPUTS = ("token", "scene", "token+scene", "task")
 #: How an observation step's LiDAR enters its memory token (see :attr:`KDPConfig.lidar_encoder`).
 LIDAR_ENCODERS = ("linear", "ring")
+#: Where the sampler's noise comes from at each decision (see :attr:`KDPConfig.sampler_noise`).
+SAMPLER_NOISE = ("fresh", "episode")
 
 
 #: Fields added after the first release whose default is not what a ``config.json`` without them
@@ -240,6 +242,11 @@ class KDPConfig(PreTrainedConfig):
     clip_sample_range: float = 1.0
     #: Denoising steps at inference. None: ``num_train_timesteps``.
     num_inference_steps: int | None = None
+    #: The sampler's noise at inference: "fresh" draws new noise at every decision (LeRobot's
+    #: diffusion policy); "episode" replays the first decision's draws for the whole episode (until
+    #: ``reset()``), so with DDIM the policy is a fixed function of what it observed and cannot switch
+    #: between go and wait only because the noise changed (docs/policy.md). Training is unaffected.
+    sampler_noise: str = "fresh"
 
     # ----------------------------------------------------------------------------------------------
     # Loss.
@@ -370,6 +377,8 @@ class KDPConfig(PreTrainedConfig):
                 f"num_inference_steps must be None or between 1 and num_train_timesteps "
                 f"({self.num_train_timesteps}). Got {self.num_inference_steps}."
             )
+        if self.sampler_noise not in SAMPLER_NOISE:
+            raise ValueError(f"sampler_noise must be one of {list(SAMPLER_NOISE)}. Got {self.sampler_noise!r}.")
         if self.clip_sample and self.clip_sample_range <= 0:
             raise ValueError(f"clip_sample_range must be > 0. Got {self.clip_sample_range}.")
         if self.drop_n_last_frames < 0:

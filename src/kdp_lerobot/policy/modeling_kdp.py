@@ -36,7 +36,7 @@ from .moe import (
     selection_entropy,
     selection_fractions,
 )
-from .sampling import Generators, StepCoefficients, randn, schedule_coefficients
+from .sampling import EpisodeNoise, Generators, StepCoefficients, randn, schedule_coefficients
 
 logger = logging.getLogger(__name__)
 
@@ -225,6 +225,7 @@ class KDPPolicy(PreTrainedPolicy):
         self.model = KDPModel(config)
         self._recorder: RoutingRecorder | None = None
         self._queues: dict[str, deque] = {}
+        self._episode_noise = EpisodeNoise()
         self.reset()
 
     @classmethod
@@ -263,6 +264,7 @@ class KDPPolicy(PreTrainedPolicy):
         """Clear the observation and action queues; call on ``env.reset()``."""
         self._queues = {key: deque(maxlen=self.config.observation_window) for key in self.model.obs_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
+        self._episode_noise.clear()  # sampler_noise="episode": the next episode draws its own
 
     # ---------------------------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
@@ -296,11 +298,15 @@ class KDPPolicy(PreTrainedPolicy):
 
         The first observation of an episode fills the whole history (LeRobot's ``populate_queues``).
         ``router_input="task"`` also needs ``batch["task"]`` (LeRobot passes the env's task string).
+        With ``sampler_noise="episode"`` every decision until ``reset()`` replays the draws that
+        ``generator`` (or torch's global generator) gave the first one.
         """
         task = self._task_keys(batch)
         batch = {k: batch[k] for k in self.model.obs_keys}
         self._queues = populate_queues(self._queues, batch)
         if len(self._queues[ACTION]) == 0:
+            if self.config.sampler_noise == "episode":
+                generator = self._episode_noise.generators(generator, next(iter(batch.values())).device)
             actions = self.predict_action_chunk({**batch, **task}, noise=noise, generator=generator)
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()

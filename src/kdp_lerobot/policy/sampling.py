@@ -166,3 +166,47 @@ def sample_loop(
     for i in range(coef.num_steps):
         sample = scheduler_step(coef, i, denoise(sample, i), sample, generator)
     return sample
+
+
+def _copy_generator(g: torch.Generator) -> torch.Generator:
+    copy = torch.Generator(device=g.device)
+    copy.set_state(g.get_state())
+    return copy
+
+
+class EpisodeNoise:
+    """The sampler's draws of an episode's first decision, replayed at every later decision.
+
+    With it (``KDPConfig.sampler_noise="episode"``) a DDIM policy is a fixed function of its
+    observation history for the whole episode: the same scene gives the same plan, so the policy
+    cannot switch between the modes of its action distribution (go or wait at a yield point) from
+    one step to the next only because the noise changed. The first decision takes its generators
+    from the caller (copied, so the caller's are not advanced), or seeds one from torch's global
+    generator; :meth:`clear` (the policy's ``reset``) lets the next episode draw again.
+    """
+
+    def __init__(self) -> None:
+        self._generators: Generators = None
+        self._states: list[Tensor] = []
+
+    def clear(self) -> None:
+        self._generators, self._states = None, []
+
+    def generators(self, generator: Generators, device: torch.device | str = "cpu") -> Generators:
+        """Generators positioned at the episode's first draws (``generator`` is used only for the
+        first decision after :meth:`clear`)."""
+        if self._generators is None:
+            if generator is None:
+                seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
+                self._generators = torch.Generator(device=torch.device(device)).manual_seed(seed)
+            elif isinstance(generator, torch.Generator):
+                self._generators = _copy_generator(generator)
+            else:
+                self._generators = [_copy_generator(g) for g in generator]
+            gens = [self._generators] if isinstance(self._generators, torch.Generator) else self._generators
+            self._states = [g.get_state() for g in gens]
+        else:
+            gens = [self._generators] if isinstance(self._generators, torch.Generator) else self._generators
+            for g, state in zip(gens, self._states):
+                g.set_state(state)
+        return self._generators
