@@ -137,6 +137,15 @@ def test_episode_noise_from_the_command_line(shipped_checkpoint, tmp_path, capsy
                     "--max-episode-steps", "3", "--sampler-noise", "episode", "--no-progress",
                     "--out", str(tmp_path)]) == 0
     assert json.loads((tmp_path / "results.json").read_text())["summary"]["InRamp"]["episodes"] == 1
+    # a deterministic DDIM policy (temperature 0)
+    zero = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDIM", 3, sampler_temperature=0.0)
+    assert zero.policy.config.sampler_temperature == 0.0
+    assert bm.main(["--policy", str(shipped_checkpoint), "--scenarios", "InRamp", "--episodes", "1",
+                    "--max-episode-steps", "3", "--noise-scheduler", "DDIM", "--sampler-temperature", "0",
+                    "--no-progress"]) == 0
+    assert bm.main(["--policy", str(shipped_checkpoint), "--episodes", "1", "--noise-scheduler", "DDPM",
+                    "--sampler-temperature", "0", "--no-progress"]) == 2
+    assert "use noise_scheduler_type=DDIM" in capsys.readouterr().err
 
 
 def test_policy_actor_passes_each_envs_task_string(shipped_checkpoint, tmp_path):

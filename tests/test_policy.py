@@ -817,3 +817,31 @@ def test_episode_noise_replays_the_first_decisions_draws(backend):
     assert not torch.allclose(policy.select_action(obs, generator=g), first)
     with pytest.raises(ValueError, match="sampler_noise must be one of"):
         make_config(sampler_noise="per_step")
+
+
+def test_sampler_temperature_scales_ddims_initial_noise():
+    """sampler_temperature scales the drawn x_T (DDIM's only randomness) after the draw: 0 is one
+    action per observation whatever the generator, 0.5 is the decision from half the same draw."""
+    torch.manual_seed(0)
+    policy = KDPPolicy(make_config(noise_scheduler_type="DDIM", num_inference_steps=4)).eval()
+    model, cfg = policy.model, policy.config
+    obs = torch.randn(3, cfg.n_obs_steps, cfg.observation_dim)
+
+    def gens(*seeds):
+        return [torch.Generator().manual_seed(s) for s in seeds]
+
+    draw = torch.cat([torch.randn((1, cfg.horizon, model.action_dim), generator=g) for g in gens(5, 6, 7)])
+    default = model.sample_actions(obs, generator=gens(5, 6, 7))
+    torch.testing.assert_close(default, model.sample_actions(obs, noise=draw.clone()), rtol=0, atol=1e-6)
+    cfg.sampler_temperature = 0.5
+    torch.testing.assert_close(model.sample_actions(obs, generator=gens(5, 6, 7)),
+                               model.sample_actions(obs, noise=0.5 * draw), rtol=0, atol=1e-6)
+    assert not torch.allclose(model.sample_actions(obs, generator=gens(5, 6, 7)), default)
+    cfg.sampler_temperature = 0.0
+    zero = model.sample_actions(obs, generator=gens(5, 6, 7))
+    torch.testing.assert_close(model.sample_actions(obs, generator=gens(8, 9, 10)), zero, rtol=0, atol=0)
+    torch.testing.assert_close(model.sample_actions(obs, noise=torch.zeros_like(draw)), zero, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="sampler_temperature must be >= 0"):
+        make_config(noise_scheduler_type="DDIM", sampler_temperature=-0.1)
+    with pytest.raises(ValueError, match="DDPM draws noise at every step: use noise_scheduler_type=DDIM"):
+        make_config(noise_scheduler_type="DDPM", sampler_temperature=0.0)

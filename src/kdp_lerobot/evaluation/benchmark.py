@@ -136,9 +136,9 @@ class PolicyActor:
 
 def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | None = None,
                       num_inference_steps: int | None = None, require_type: str | None = None,
-                      sampler_noise: str | None = None) -> PolicyActor:
+                      sampler_noise: str | None = None, sampler_temperature: float | None = None) -> PolicyActor:
     """A checkpoint directory as an actor, with the sampler overrides the CLIs offer
-    (``sampler_noise``: kdp only, see ``KDPConfig.sampler_noise``).
+    (``sampler_noise``, ``sampler_temperature``: kdp only, see ``KDPConfig``).
 
     Raises :class:`~kdp_lerobot.evaluation.checkpoint.CheckpointError` (a ``ValueError``) naming the
     problem when the folder is not a pretrained_model that fits the driving env.
@@ -155,10 +155,12 @@ def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | Non
         if "num_inference_steps" not in config:
             raise ValueError(f"--num-inference-steps: a {config['type']!r} policy has no diffusion sampler")
         overrides["num_inference_steps"] = num_inference_steps
-    if sampler_noise:
-        if config["type"] != "kdp":
-            raise ValueError(f"--sampler-noise: a {config['type']!r} policy has no sampler_noise setting (kdp only)")
-        overrides["sampler_noise"] = sampler_noise
+    for flag, key, value in (("--sampler-noise", "sampler_noise", sampler_noise),
+                             ("--sampler-temperature", "sampler_temperature", sampler_temperature)):
+        if value is not None:
+            if config["type"] != "kdp":
+                raise ValueError(f"{flag}: a {config['type']!r} policy has no {key} setting (kdp only)")
+            overrides[key] = value
     from draccus.utils import ParsingError
 
     try:
@@ -302,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-inference-steps", type=int, default=None, help="kdp/diffusion: denoising steps")
     p.add_argument("--sampler-noise", choices=["fresh", "episode"], default=None,
                    help="kdp: fresh noise at every decision, or the episode's first draws replayed (default: the checkpoint's)")
+    p.add_argument("--sampler-temperature", type=float, default=None,
+                   help="kdp, DDIM: scale of the initial noise (0: one deterministic action per history; default: the checkpoint's)")
     p.add_argument("--out", default=None, help="directory for results.json and results.md")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -318,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
             actor = RPIDActor()
         else:
             actor = load_policy_actor(args.policy, args.device, args.noise_scheduler, args.num_inference_steps,
-                                      sampler_noise=args.sampler_noise)
+                                      sampler_noise=args.sampler_noise,
+                                      sampler_temperature=args.sampler_temperature)
         result = benchmark(actor, scenarios, args.episodes, args.seed, args.batch_envs, not args.no_progress,
                            args.max_episode_steps)
     except ValueError as err:

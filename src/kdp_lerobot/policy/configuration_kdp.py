@@ -247,6 +247,10 @@ class KDPConfig(PreTrainedConfig):
     #: ``reset()``), so with DDIM the policy is a fixed function of what it observed and cannot switch
     #: between go and wait only because the noise changed (docs/policy.md). Training is unaffected.
     sampler_noise: str = "fresh"
+    #: Scale of the initial noise x_T that a DDIM decision starts from (its only randomness): 1.0
+    #: samples the learned action distribution, 0.0 is one deterministic action per observation
+    #: history, near the distribution's median. Needs DDIM when not 1.0 (DDPM draws at every step).
+    sampler_temperature: float = 1.0
 
     # ----------------------------------------------------------------------------------------------
     # Loss.
@@ -379,6 +383,13 @@ class KDPConfig(PreTrainedConfig):
             )
         if self.sampler_noise not in SAMPLER_NOISE:
             raise ValueError(f"sampler_noise must be one of {list(SAMPLER_NOISE)}. Got {self.sampler_noise!r}.")
+        if not self.sampler_temperature >= 0:
+            raise ValueError(f"sampler_temperature must be >= 0. Got {self.sampler_temperature}.")
+        if self.sampler_temperature != 1.0 and self.noise_scheduler_type != "DDIM":
+            raise ValueError(
+                f"sampler_temperature={self.sampler_temperature} scales DDIM's initial noise; "
+                f"{self.noise_scheduler_type} draws noise at every step: use noise_scheduler_type=DDIM"
+            )
         if self.clip_sample and self.clip_sample_range <= 0:
             raise ValueError(f"clip_sample_range must be > 0. Got {self.clip_sample_range}.")
         if self.drop_n_last_frames < 0:

@@ -141,11 +141,14 @@ class KDPModel(nn.Module):
         """Full denoised action sequences [B, horizon, A] for normalized obs [B, n_obs, obs_dim]
         (``category`` [B]: the knowledge categories, needed by ``router_input="task"`` only).
         ``generator``: one for the batch, or one per sample (then a sample's actions do not depend
-        on the other samples of the call)."""
+        on the other samples of the call). Drawn noise is scaled by ``sampler_temperature`` (after
+        the draw, so every temperature consumes the generators alike); given ``noise`` is used as is."""
         coef = self.coefficients()
         b = obs.shape[0]
         if noise is None:
             noise = randn((b, self.config.horizon, self.action_dim), generator, obs.device, obs.dtype)
+            if self.config.sampler_temperature != 1.0:
+                noise = noise.mul_(self.config.sampler_temperature)
         with torch.inference_mode():
             decision = self.inference.prepare(obs, coef, capture=recorder is not None, category=category)
             out = decision.sample(coef, noise, generator)
