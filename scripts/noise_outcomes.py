@@ -16,21 +16,21 @@ and its spread, and with the second file the episodes that succeed with one nois
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-from pathlib import Path
 
 import torch
+
+from kdp_lerobot.evaluation.metrics import read_results
 
 #: The benchmark's action layout: [a1 steering, a2 accelerator] (kdp_lerobot.spec).
 ACCEL = -1
 
 
 def _load(place: str) -> dict:
-    path = Path(place) if place.endswith(".json") else Path(place) / "results.json"
-    if not path.is_file():
-        raise SystemExit(f"noise_outcomes: {path} does not exist (run kdp-benchmark --out first)")
-    return json.loads(path.read_text())
+    try:
+        return read_results(place)
+    except FileNotFoundError as err:
+        raise SystemExit(f"noise_outcomes: {err}") from None
 
 
 def outcome(ep: dict) -> str:

@@ -6,16 +6,14 @@
 
 from __future__ import annotations
 
-import json
 import sys
-from pathlib import Path
 
-from kdp_lerobot.evaluation.metrics import markdown_table
+from kdp_lerobot.evaluation.metrics import markdown_table, read_results
 
 
 def main(dirs: list[str]) -> None:
     # a kdp-benchmark output folder, or a results.json copied elsewhere (docs/results/*.json)
-    results = [json.loads((Path(d) if d.endswith(".json") else Path(d) / "results.json").read_text()) for d in dirs]
+    results = [read_results(d) for d in dirs]
     lines = []
     for i, r in enumerate(results):
         table = markdown_table(r["summary"], r.get("label", r["policy"])).splitlines()

@@ -20,22 +20,19 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import statistics
-from pathlib import Path
 
-from kdp_lerobot.evaluation.metrics import wilson_interval
+from kdp_lerobot.evaluation.metrics import read_results, wilson_interval
 
 SCENARIO_ORDER = ("InRamp", "Intersection", "Roundabout")
 
 
 def _load(place: str) -> dict:
     """A ``kdp-benchmark --out`` folder, or its ``results.json`` (or a copy of it, as in docs/results)."""
-    path = Path(place) if place.endswith(".json") else Path(place) / "results.json"
-    if not path.is_file():
-        hint = "" if place.endswith(".json") else f" (run kdp-benchmark --out {place} first)"
-        raise SystemExit(f"seed_summary: {path} does not exist{hint}")
-    return json.loads(path.read_text())
+    try:
+        return read_results(place)
+    except FileNotFoundError as err:
+        raise SystemExit(f"seed_summary: {err}") from None
 
 
 def summarize(models: list[tuple[str, list[dict]]]) -> str:

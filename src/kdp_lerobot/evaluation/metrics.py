@@ -14,7 +14,9 @@ inside [0, 1] and is honest at rates of 0 or 1, where the normal approximation c
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -22,6 +24,16 @@ import numpy as np
 EVAL_SEED_BASE = 100_000
 #: Validation seeds (choosing a checkpoint, ``kdp-select``) start here, apart from the test seeds below.
 VAL_SEED_BASE = 150_000
+
+
+def read_results(place: str) -> dict:
+    """A ``kdp-benchmark --out`` folder's ``results.json``, or such a file itself (the copies in
+    docs/results); FileNotFoundError naming the path (and the command that writes a folder's)."""
+    path = Path(place) if place.endswith(".json") else Path(place) / "results.json"
+    if not path.is_file():
+        hint = "" if place.endswith(".json") else f" (run kdp-benchmark --out {place} first)"
+        raise FileNotFoundError(f"{path} does not exist{hint}")
+    return json.loads(path.read_text())
 
 
 @dataclass
