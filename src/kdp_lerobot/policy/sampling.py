@@ -203,10 +203,12 @@ class EpisodeNoise:
                 self._generators = _copy_generator(generator)
             else:
                 self._generators = [_copy_generator(g) for g in generator]
-            gens = [self._generators] if isinstance(self._generators, torch.Generator) else self._generators
-            self._states = [g.get_state() for g in gens]
+            self._states = [g.get_state() for g in self._listed()]
         else:
-            gens = [self._generators] if isinstance(self._generators, torch.Generator) else self._generators
-            for g, state in zip(gens, self._states):
+            for g, state in zip(self._listed(), self._states):
                 g.set_state(state)
         return self._generators
+
+    def _listed(self) -> list[torch.Generator]:
+        gens = self._generators
+        return [gens] if isinstance(gens, torch.Generator) else list(gens)
