@@ -14,12 +14,19 @@ seed pairings the first model wins, and the exact two-sided permutation p-value 
 with the training seeds as the units (every split of the pooled seeds into two groups of the
 original sizes). With three seeds each the smallest possible p is 0.10: three seeds can show a
 consistent direction, not establish a difference at the 5 % level.
+
+With ``--paired`` the two models' folders are taken in order as the same checkpoints (or training
+seeds) under two settings, e.g. two sampler temperatures: per scenario it prints each seed's own
+difference, how many seeds the first setting wins, and, since both ran the same episode seeds, the
+episodes that only one of the two settings solved, pooled over seeds, with the exact two-sided
+McNemar p-value (a binomial test of those discordant episodes).
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import statistics
 
 from kdp_lerobot.evaluation.metrics import read_results, wilson_interval
@@ -89,11 +96,57 @@ def compare(models: list[tuple[str, list[dict]]]) -> str:
     return "\n".join(lines)
 
 
+def mcnemar_p(only_a: int, only_b: int) -> float:
+    """Exact two-sided McNemar p-value: ``only_a`` and ``only_b`` discordant pairs, Binomial(n, 1/2)."""
+    n, k = only_a + only_b, min(only_a, only_b)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
+def _outcomes(result: dict, scenario: str) -> dict:
+    return {e["seed"]: e["success"] for e in result.get("episodes", []) if e["scenario"] == scenario}
+
+
+def compare_paired(models: list[tuple[str, list[dict]]]) -> str:
+    """Markdown table for one set of checkpoints under two settings (seed k against seed k)."""
+    (label_a, res_a), (label_b, res_b) = models
+    if len(res_a) != len(res_b):
+        raise SystemExit(f"seed_summary: --paired needs as many folders for {label_a!r} ({len(res_a)}) "
+                         f"as for {label_b!r} ({len(res_b)}), in the same order")
+    lines = [f"| scenario | success, {label_a} minus {label_b}, per seed | mean | seeds won by {label_a} | "
+             f"episodes solved by {label_a} only / {label_b} only | McNemar p (two-sided) |",
+             "|---|---|---|---|---|---|"]
+    for scenario in SCENARIO_ORDER:
+        pairs = [(a, b) for a, b in zip(res_a, res_b) if scenario in a["summary"] and scenario in b["summary"]]
+        if not pairs:
+            continue
+        diffs = [a["summary"][scenario]["success_rate"] - b["summary"][scenario]["success_rate"] for a, b in pairs]
+        only_a = only_b = 0
+        for k, (a, b) in enumerate(pairs):
+            ea, eb = _outcomes(a, scenario), _outcomes(b, scenario)
+            if not ea or set(ea) != set(eb):
+                raise SystemExit(f"seed_summary: --paired: seed {k} of {label_a!r} and of {label_b!r} did not run "
+                                 f"the same {scenario} episodes (compare benchmarks of the same --seed and --episodes)")
+            only_a += sum(ea[s] and not eb[s] for s in ea)
+            only_b += sum(eb[s] and not ea[s] for s in ea)
+        lines.append(f"| {scenario} | {' / '.join(f'{d:+.2f}' for d in diffs)} | {statistics.mean(diffs):+.3f} | "
+                     f"{sum(d > 0 for d in diffs)} of {len(diffs)} | {only_a} / {only_b} | "
+                     f"{mcnemar_p(only_a, only_b):.3f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="seed_summary.py", description=__doc__.splitlines()[0])
     p.add_argument("--model", nargs="+", action="append", required=True, metavar=("LABEL", "DIR"),
                    help="a model's label, then its kdp-benchmark output folders or results.json files (one per training seed)")
+    p.add_argument("--paired", action="store_true",
+                   help="two models whose k-th folders are the same checkpoint under two settings: per-seed "
+                        "differences and a McNemar test over the shared episode seeds")
     args = p.parse_args(argv)
+    if args.paired and len(args.model) != 2:
+        p.error(f"--paired compares exactly two --model groups, got {len(args.model)}")
     models = []
     for group in args.model:
         if len(group) < 2:
@@ -102,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     print(summarize(models))
     if len(models) == 2:
         print()
-        print(compare(models))
+        print(compare_paired(models) if args.paired else compare(models))
     return 0
 
 

@@ -238,3 +238,32 @@ def test_seed_summary_compares_two_models_over_seeds():
     table = mod.compare([("A", [result(0.9), result(0.7)]), ("B", [result(0.8), result(0.6)])]).splitlines()
     assert len(table) == 3
     assert [c.strip() for c in table[2].strip("|").split("|")] == ["InRamp", "+0.100", "3 of 4", "0.67"]
+
+
+def test_seed_summary_paired_settings_of_the_same_checkpoints(tmp_path, capsys):
+    """--paired: seed k against seed k, and the exact McNemar p of the discordant episodes by hand."""
+    mod = _seed_summary_module()
+    assert mod.mcnemar_p(0, 0) == 1.0
+    assert mod.mcnemar_p(3, 0) == pytest.approx(2 / 8)  # 2 * P(X <= 0), X ~ Bin(3, 1/2)
+    assert mod.mcnemar_p(1, 4) == pytest.approx(2 * 6 / 32)  # 2 * P(X <= 1), X ~ Bin(5, 1/2)
+
+    def result(wins):
+        episodes = [{"scenario": "InRamp", "seed": s, "success": s in wins} for s in range(4)]
+        return {"summary": {"InRamp": {"episodes": 4, "success_rate": len(wins) / 4, "collision_rate": 0.0}},
+                "episodes": episodes}
+
+    a = [result({0, 1, 2}), result({0, 1, 2, 3})]
+    b = [result({0, 3}), result({1, 2, 3})]
+    table = mod.compare_paired([("A", a), ("B", b)]).splitlines()
+    assert [c.strip() for c in table[2].strip("|").split("|")] == [
+        "InRamp", "+0.25 / +0.25", "+0.250", "2 of 2", "3 / 1", f"{mod.mcnemar_p(3, 1):.3f}"]
+    with pytest.raises(SystemExit, match="as many folders"):
+        mod.compare_paired([("A", a), ("B", b[:1])])
+    other = {**b[0], "episodes": [{**e, "seed": e["seed"] + 10} for e in b[0]["episodes"]]}
+    with pytest.raises(SystemExit, match="same InRamp episodes"):
+        mod.compare_paired([("A", a[:1]), ("B", [other])])
+    for k, r in enumerate(a + b):
+        (tmp_path / f"{k}.json").write_text(json.dumps(r))
+    with pytest.raises(SystemExit):
+        mod.main(["--paired", "--model", "A", str(tmp_path / "0.json")])
+    assert "exactly two" in capsys.readouterr().err
