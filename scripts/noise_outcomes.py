@@ -20,7 +20,7 @@ import statistics
 
 import torch
 
-from kdp_lerobot.evaluation.metrics import read_results
+from kdp_lerobot.evaluation.metrics import paired_successes, read_results
 
 #: The benchmark's action layout: [a1 steering, a2 accelerator] (kdp_lerobot.spec).
 ACCEL = -1
@@ -68,11 +68,11 @@ def main(argv: list[str] | None = None) -> int:
             sd = statistics.stdev(values) if len(values) > 1 else 0.0
             print(f"| {name} | {len(values)} | {statistics.fmean(values):+.3f} | {sd:.3f} |")
     if args.fresh:
-        fresh = {(e["scenario"], e["seed"]): e["success"] for e in _load(args.fresh)["episodes"]}
-        missing = [(e["scenario"], e["seed"]) for e in episodes if (e["scenario"], e["seed"]) not in fresh]
-        if missing:
-            raise SystemExit(f"noise_outcomes: {args.fresh} lacks episodes {missing[:3]}...: use the same seeds")
-        pairs = [(fresh[(e["scenario"], e["seed"])], e["success"]) for e in episodes]
+        try:
+            # (fresh, replayed) per episode; the fresh run may hold more episodes than the replayed one
+            pairs = [(f, s) for s, f in paired_successes(episodes, _load(args.fresh)["episodes"], subset=True).values()]
+        except ValueError as err:
+            raise SystemExit(f"noise_outcomes: {args.fresh}: {err}: use the same seeds") from None
         counts = {k: sum(1 for f, s in pairs if (f, s) == k) for k in
                   ((True, True), (True, False), (False, True), (False, False))}
         print(f"success with both noises {counts[True, True]}, fresh only {counts[True, False]}, "

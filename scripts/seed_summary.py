@@ -29,7 +29,7 @@ import itertools
 import math
 import statistics
 
-from kdp_lerobot.evaluation.metrics import read_results, wilson_interval
+from kdp_lerobot.evaluation.metrics import paired_successes, read_results, wilson_interval
 
 SCENARIO_ORDER = ("InRamp", "Intersection", "Roundabout")
 
@@ -105,10 +105,6 @@ def mcnemar_p(only_a: int, only_b: int) -> float:
     return min(1.0, 2 * tail)
 
 
-def _outcomes(result: dict, scenario: str) -> dict:
-    return {e["seed"]: e["success"] for e in result.get("episodes", []) if e["scenario"] == scenario}
-
-
 def compare_paired(models: list[tuple[str, list[dict]]]) -> str:
     """Markdown table for one set of checkpoints under two settings (seed k against seed k)."""
     (label_a, res_a), (label_b, res_b) = models
@@ -125,12 +121,17 @@ def compare_paired(models: list[tuple[str, list[dict]]]) -> str:
         diffs = [a["summary"][scenario]["success_rate"] - b["summary"][scenario]["success_rate"] for a, b in pairs]
         only_a = only_b = 0
         for k, (a, b) in enumerate(pairs):
-            ea, eb = _outcomes(a, scenario), _outcomes(b, scenario)
-            if not ea or set(ea) != set(eb):
+            ea, eb = ([e for e in r.get("episodes", []) if e["scenario"] == scenario] for r in (a, b))
+            try:
+                if not ea:
+                    raise ValueError(f"{label_a!r} stored no episodes")
+                outcomes = paired_successes(ea, eb).values()
+            except ValueError as err:
                 raise SystemExit(f"seed_summary: --paired: seed {k} of {label_a!r} and of {label_b!r} did not run "
-                                 f"the same {scenario} episodes (compare benchmarks of the same --seed and --episodes)")
-            only_a += sum(ea[s] and not eb[s] for s in ea)
-            only_b += sum(eb[s] and not ea[s] for s in ea)
+                                 f"the same {scenario} episodes ({err}; compare benchmarks of the same --seed and "
+                                 f"--episodes)") from None
+            only_a += sum(sa and not sb for sa, sb in outcomes)
+            only_b += sum(sb and not sa for sa, sb in outcomes)
         lines.append(f"| {scenario} | {' / '.join(f'{d:+.2f}' for d in diffs)} | {statistics.mean(diffs):+.3f} | "
                      f"{sum(d > 0 for d in diffs)} of {len(diffs)} | {only_a} / {only_b} | "
                      f"{mcnemar_p(only_a, only_b):.3f} |")

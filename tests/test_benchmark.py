@@ -105,6 +105,44 @@ def test_wilson_interval_hand_values():
     assert s["collision_ci95"] == pytest.approx(wilson_interval(4, 30))
 
 
+def test_paired_successes_match_episodes_by_scenario_and_seed():
+    from kdp_lerobot.evaluation.metrics import paired_successes
+
+    def eps(scenario, wins, seeds):
+        return [{"scenario": scenario, "seed": s, "success": s in wins} for s in seeds]
+
+    a = eps("InRamp", {1}, [1, 2]) + eps("Roundabout", {1}, [1])
+    b = eps("Roundabout", set(), [1]) + eps("InRamp", {1, 2}, [2, 1])  # order does not matter
+    assert paired_successes(a, b) == {("InRamp", 1): (True, True), ("InRamp", 2): (False, True),
+                                      ("Roundabout", 1): (True, False)}
+    with pytest.raises(ValueError, match=r"the second lacks episodes \[\('Roundabout', 1\)\]"):
+        paired_successes(a, b[1:])
+    with pytest.raises(ValueError, match=r"the first lacks episodes \[\('Roundabout', 1\)\]"):
+        paired_successes(a[:2], b)
+    assert paired_successes(a[:2], b, subset=True) == {("InRamp", 1): (True, True), ("InRamp", 2): (False, True)}
+
+
+def test_noise_outcomes_pairs_the_replayed_run_with_the_fresh_one(tmp_path, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("noise_outcomes", Path(__file__).parents[1] / "scripts" / "noise_outcomes.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def write(name, wins, seeds):
+        episodes = [{"scenario": "InRamp", "seed": s, "success": s in wins, "crashed": s not in wins,
+                     "time_limit": False} for s in seeds]
+        (tmp_path / name).write_text(json.dumps({"episodes": episodes}))
+        return str(tmp_path / name)
+
+    replayed = write("episode.json", {0, 1}, [0, 1, 2])
+    fresh = write("fresh.json", {1, 2}, [0, 1, 2, 3])  # the fresh run may hold more episodes
+    assert mod.main([replayed, fresh]) == 0
+    assert "success with both noises 1, fresh only 1, episode only 1, neither 0" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="lacks episodes .*use the same seeds"):
+        mod.main([replayed, write("short.json", {1}, [0, 1])])
+
+
 def test_sampling_policy_episodes_do_not_depend_on_batching(shipped_checkpoint):
     """Every episode gets its own sampler generator from its seed: a stochastic DDPM policy gives
     the same episode for a seed alone in its wave, or third in a wave of three."""

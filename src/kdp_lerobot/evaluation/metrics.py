@@ -36,6 +36,25 @@ def read_results(place: str) -> dict:
     return json.loads(path.read_text())
 
 
+def paired_successes(a: list[dict], b: list[dict], *, subset: bool = False) -> dict[tuple[str, int], tuple[bool, bool]]:
+    """Success of each episode of ``a`` beside the same episode of ``b``: {(scenario, seed): (a's, b's)}.
+
+    ``a`` and ``b`` are the ``episodes`` lists of two benchmark results. The episodes must match:
+    ValueError names those of ``a`` that ``b`` lacks and, unless ``subset`` (``b`` may hold more),
+    those of ``b`` that ``a`` lacks.
+    """
+    success_b = {(e["scenario"], e["seed"]): e["success"] for e in b}
+    pairs = {(e["scenario"], e["seed"]): (e["success"], success_b.get((e["scenario"], e["seed"]))) for e in a}
+    missing = sorted(k for k, (_, sb) in pairs.items() if sb is None)
+    extra = [] if subset else sorted(set(success_b) - set(pairs))
+    if missing or extra:
+        parts = [f"{label} {keys[:3]}{'...' if len(keys) > 3 else ''}"
+                 for label, keys in (("the second lacks episodes", missing), ("the first lacks episodes", extra))
+                 if keys]
+        raise ValueError("; ".join(parts))
+    return pairs
+
+
 @dataclass
 class EpisodeResult:
     scenario: str
