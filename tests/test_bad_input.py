@@ -203,6 +203,8 @@ def test_sampler_flags_on_a_policy_without_a_sampler(checkpoint_copy, capsys):
     _edit_config(checkpoint_copy, type="diffusion")
     err = _benchmark_error(checkpoint_copy, capsys, "--sampler-noise", "episode")
     assert "--sampler-noise: a 'diffusion' policy has no sampler_noise setting (kdp only)" in err
+    err = _benchmark_error(checkpoint_copy, capsys, "--temporal-ensemble-coeff", "0.01")
+    assert "--temporal-ensemble-coeff: a 'diffusion' policy has no temporal ensembling" in err
 
 
 # -- datasets ------------------------------------------------------------------------------------

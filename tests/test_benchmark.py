@@ -186,6 +186,20 @@ def test_episode_noise_from_the_command_line(shipped_checkpoint, tmp_path, capsy
     assert "use noise_scheduler_type=DDIM" in capsys.readouterr().err
 
 
+def test_temporal_ensembling_from_the_command_line(shipped_checkpoint, tmp_path):
+    """kdp-benchmark --temporal-ensemble-coeff: the checkpoint ensembles its plans; its episodes still
+    depend only on their seeds (each env's plans are averaged apart from the others')."""
+    actor = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDIM", 3, temporal_ensemble_coeff=0.01)
+    assert actor.policy.config.temporal_ensemble_coeff == 0.01 and actor.policy._ensembler is not None
+    one = bm.benchmark(actor, ["Intersection"], 2, batch_envs=1, progress=False, max_episode_steps=8)
+    two = bm.benchmark(actor, ["Intersection"], 2, batch_envs=2, progress=False, max_episode_steps=8)
+    assert [e["reward"] for e in one["episodes"]] == pytest.approx([e["reward"] for e in two["episodes"]], rel=1e-5)
+    assert bm.main(["--policy", str(shipped_checkpoint), "--scenarios", "InRamp", "--episodes", "1",
+                    "--max-episode-steps", "3", "--noise-scheduler", "DDIM", "--num-inference-steps", "3",
+                    "--temporal-ensemble-coeff", "0.01", "--no-progress", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "results.json").read_text())["summary"]["InRamp"]["episodes"] == 1
+
+
 def test_policy_actor_passes_each_envs_task_string(shipped_checkpoint, tmp_path):
     """The task routing design reads the task string at inference; kdp-benchmark (and kdp-analyze,
     DAgger recording) pass each env's, as lerobot-eval does. Without it such a checkpoint failed."""

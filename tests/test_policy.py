@@ -196,6 +196,8 @@ def test_config_saved_before_a_field_loads_as_it_was(tmp_path, missing):
         ({"router_input": "token+scene", "use_moe": False}, r"router_input='token\+scene' needs use_moe=True"),
         ({"masked_state_indices": [8, 8]}, r"masked_state_indices must be distinct integers >= 0"),
         ({"masked_state_indices": [-1]}, r"masked_state_indices must be distinct integers >= 0"),
+        ({"temporal_ensemble_coeff": 0.01, "n_action_steps": 2},
+         r"temporal_ensemble_coeff=0.01 averages plans made at every step; it needs n_action_steps=1. Got 2"),
     ],
 )
 def test_config_validation_errors(kwargs, message):
@@ -845,3 +847,39 @@ def test_sampler_temperature_scales_ddims_initial_noise():
         make_config(noise_scheduler_type="DDIM", sampler_temperature=-0.1)
     with pytest.raises(ValueError, match="DDPM draws noise at every step: use noise_scheduler_type=DDIM"):
         make_config(noise_scheduler_type="DDPM", sampler_temperature=0.0)
+
+
+def test_temporal_ensembling_executes_the_weighted_mean_of_the_running_plans():
+    """temporal_ensemble_coeff: the action for step k is sum_j w_j plan_j[k - j] / sum_j w_j over the
+    plans made at steps j <= k, w_j = exp(-coeff * j) (the oldest plan first); reset() starts over."""
+    torch.manual_seed(0)
+    coeff = 0.5
+    ens = KDPPolicy(make_config(noise_scheduler_type="DDIM", num_inference_steps=4,
+                                temporal_ensemble_coeff=coeff)).eval()
+    plain = KDPPolicy(make_config(noise_scheduler_type="DDIM", num_inference_steps=4)).eval()
+    plain.load_state_dict(ens.state_dict())
+    cfg = ens.config
+    assert ens.model.plan_length == cfg.horizon - cfg.n_obs_steps + 1 == 7
+    observations = [raw_observation(b=2, seed=k) for k in range(3)]
+    noises = [torch.randn(2, cfg.horizon, ACTION_DIM, generator=torch.Generator().manual_seed(k)) for k in range(3)]
+
+    def run():
+        ens.reset()
+        plain.reset()
+        executed, plans = [], []
+        for obs, noise in zip(observations, noises):
+            executed.append(ens.select_action(obs, noise=noise.clone()))
+            first = plain.select_action(obs, noise=noise.clone())  # the same history in its queues
+            plans.append(plain.predict_action_chunk(obs, noise=noise.clone(), n_actions=7))
+            torch.testing.assert_close(plans[-1][:, 0], first, rtol=0, atol=1e-6)
+        return executed, plans
+
+    executed, plans = run()
+    assert plans[0].shape == (2, 7, ACTION_DIM)
+    for k, action in enumerate(executed):
+        w = [math.exp(-coeff * j) for j in range(k + 1)]
+        expected = sum(w[j] * plans[j][:, k - j] for j in range(k + 1)) / sum(w)
+        torch.testing.assert_close(action, expected, rtol=0, atol=1e-5)
+    assert not torch.allclose(executed[1], plans[1][:, 0])  # the older plan pulls the action
+    again, _ = run()  # reset() forgets the previous episode's plans
+    torch.testing.assert_close(again[0], plans[0][:, 0], rtol=0, atol=1e-6)

@@ -136,9 +136,11 @@ class PolicyActor:
 
 def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | None = None,
                       num_inference_steps: int | None = None, require_type: str | None = None,
-                      sampler_noise: str | None = None, sampler_temperature: float | None = None) -> PolicyActor:
+                      sampler_noise: str | None = None, sampler_temperature: float | None = None,
+                      temporal_ensemble_coeff: float | None = None) -> PolicyActor:
     """A checkpoint directory as an actor, with the sampler overrides the CLIs offer
-    (``sampler_noise``, ``sampler_temperature``: kdp only, see ``KDPConfig``).
+    (``sampler_noise``, ``sampler_temperature``: kdp only, see ``KDPConfig``;
+    ``temporal_ensemble_coeff``: kdp and act).
 
     Raises :class:`~kdp_lerobot.evaluation.checkpoint.CheckpointError` (a ``ValueError``) naming the
     problem when the folder is not a pretrained_model that fits the driving env.
@@ -155,6 +157,10 @@ def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | Non
         if "num_inference_steps" not in config:
             raise ValueError(f"--num-inference-steps: a {config['type']!r} policy has no diffusion sampler")
         overrides["num_inference_steps"] = num_inference_steps
+    if temporal_ensemble_coeff is not None:
+        if config["type"] != "kdp" and "temporal_ensemble_coeff" not in config:  # kdp: older checkpoints lack it
+            raise ValueError(f"--temporal-ensemble-coeff: a {config['type']!r} policy has no temporal ensembling")
+        overrides["temporal_ensemble_coeff"] = temporal_ensemble_coeff
     for flag, key, value in (("--sampler-noise", "sampler_noise", sampler_noise),
                              ("--sampler-temperature", "sampler_temperature", sampler_temperature)):
         if value is not None:
@@ -306,6 +312,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="kdp: fresh noise at every decision, or the episode's first draws replayed (default: the checkpoint's)")
     p.add_argument("--sampler-temperature", type=float, default=None,
                    help="kdp, DDIM: scale of the initial noise (0: one deterministic action per history; default: the checkpoint's)")
+    p.add_argument("--temporal-ensemble-coeff", type=float, default=None,
+                   help="kdp, act: execute the weighted mean of the running plans' actions for this step "
+                        "(ACT's temporal ensembling; default: the checkpoint's, none)")
     p.add_argument("--out", default=None, help="directory for results.json and results.md")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -323,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             actor = load_policy_actor(args.policy, args.device, args.noise_scheduler, args.num_inference_steps,
                                       sampler_noise=args.sampler_noise,
-                                      sampler_temperature=args.sampler_temperature)
+                                      sampler_temperature=args.sampler_temperature,
+                                      temporal_ensemble_coeff=args.temporal_ensemble_coeff)
         result = benchmark(actor, scenarios, args.episodes, args.seed, args.batch_envs, not args.no_progress,
                            args.max_episode_steps)
     except ValueError as err:

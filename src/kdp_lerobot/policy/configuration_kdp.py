@@ -251,6 +251,13 @@ class KDPConfig(PreTrainedConfig):
     #: samples the learned action distribution, 0.0 is one deterministic action per observation
     #: history, near the distribution's median. Needs DDIM when not 1.0 (DDPM draws at every step).
     sampler_temperature: float = 1.0
+    #: Temporal ensembling (ACT's, through LeRobot's ``ACTTemporalEnsembler``): every decision still
+    #: samples a whole plan, and the executed action is the weighted mean of what the plans still
+    #: running say for this step, weight exp(-coeff * i) with i = 0 the oldest plan (0: equal weights,
+    #: ACT's default 0.01 leans on the older ones). A go-or-wait choice then needs several decisions
+    #: in a row to flip. None: execute the newest plan's first action (the paper's). Needs
+    #: n_action_steps=1.
+    temporal_ensemble_coeff: float | None = None
 
     # ----------------------------------------------------------------------------------------------
     # Loss.
@@ -389,6 +396,11 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(
                 f"sampler_temperature={self.sampler_temperature} scales DDIM's initial noise; "
                 f"{self.noise_scheduler_type} draws noise at every step: use noise_scheduler_type=DDIM"
+            )
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+            raise ValueError(
+                f"temporal_ensemble_coeff={self.temporal_ensemble_coeff} averages plans made at every step; "
+                f"it needs n_action_steps=1. Got {self.n_action_steps}."
             )
         if self.clip_sample and self.clip_sample_range <= 0:
             raise ValueError(f"clip_sample_range must be > 0. Got {self.clip_sample_range}.")

@@ -181,15 +181,21 @@ class KDPModel(nn.Module):
 
     def generate_actions(
         self, batch: dict[str, Tensor], noise: Tensor | None = None, recorder: RoutingRecorder | None = None,
-        generator: Generators = None,
+        generator: Generators = None, n_actions: int | None = None,
     ) -> Tensor:
-        """Executable actions [B, n_action_steps, A] (from the current observation on). The ``task``
-        design reads the samples' categories from ``batch["task"]`` (or ``batch[knowledge_key]``)."""
+        """Executable actions [B, n_actions, A] from the current observation on (default
+        ``n_action_steps``; at most :attr:`plan_length`). The ``task`` design reads the samples'
+        categories from ``batch["task"]`` (or ``batch[knowledge_key]``)."""
         obs = self.build_obs(batch)
         category = self.config.category_indices(batch, obs.shape[0], obs.device)
         actions = self.sample_actions(obs, noise=noise, generator=generator, recorder=recorder, category=category)
         start = self.config.n_obs_steps - 1
-        return actions[:, start : start + self.config.n_action_steps]
+        return actions[:, start : start + (n_actions or self.config.n_action_steps)]
+
+    @property
+    def plan_length(self) -> int:
+        """Actions a sampled sequence holds from the current observation on."""
+        return self.config.horizon - self.config.n_obs_steps + 1
 
 
 def routing_terms(routing: list[RouterOutput], knowledge: Tensor | None) -> dict[str, Tensor]:
@@ -229,6 +235,11 @@ class KDPPolicy(PreTrainedPolicy):
         self._recorder: RoutingRecorder | None = None
         self._queues: dict[str, deque] = {}
         self._episode_noise = EpisodeNoise()
+        self._ensembler = None
+        if config.temporal_ensemble_coeff is not None:
+            from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
+
+            self._ensembler = ACTTemporalEnsembler(config.temporal_ensemble_coeff, self.model.plan_length)
         self.reset()
 
     @classmethod
@@ -268,6 +279,8 @@ class KDPPolicy(PreTrainedPolicy):
         self._queues = {key: deque(maxlen=self.config.observation_window) for key in self.model.obs_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
         self._episode_noise.clear()  # sampler_noise="episode": the next episode draws its own
+        if self._ensembler is not None:
+            self._ensembler.reset()
 
     # ---------------------------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
@@ -278,9 +291,9 @@ class KDPPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                             generator: Generators = None, **kwargs) -> Tensor:
-        """Actions [B, n_action_steps, A] (normalized). Uses the observation queues when
-        ``select_action`` filled them, else the batch itself ([B, n_obs, dim] or [B, dim]).
+                             generator: Generators = None, n_actions: int | None = None, **kwargs) -> Tensor:
+        """Actions [B, n_actions, A] (normalized; default ``n_action_steps``). Uses the observation
+        queues when ``select_action`` filled them, else the batch itself ([B, n_obs, dim] or [B, dim]).
         ``generator``: the sampler's randomness, one for the batch or one per sample."""
         if any(len(self._queues[k]) > 0 for k in self.model.obs_keys):
             # Every obs_stride-th frame, ending at the current one: the dataset's observation_delta_indices.
@@ -292,7 +305,8 @@ class KDPPolicy(PreTrainedPolicy):
                 v = batch[k]
                 obs_batch[k] = v.unsqueeze(1).expand(-1, self.config.n_obs_steps, -1) if v.ndim == 2 else v
         obs_batch.update(self._task_keys(batch))
-        return self.model.generate_actions(obs_batch, noise=noise, recorder=self._recorder, generator=generator)
+        return self.model.generate_actions(obs_batch, noise=noise, recorder=self._recorder, generator=generator,
+                                           n_actions=n_actions)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None,
@@ -302,7 +316,8 @@ class KDPPolicy(PreTrainedPolicy):
         The first observation of an episode fills the whole history (LeRobot's ``populate_queues``).
         ``router_input="task"`` also needs ``batch["task"]`` (LeRobot passes the env's task string).
         With ``sampler_noise="episode"`` every decision until ``reset()`` replays the draws that
-        ``generator`` (or torch's global generator) gave the first one.
+        ``generator`` (or torch's global generator) gave the first one. With
+        ``temporal_ensemble_coeff`` every call samples a whole plan and returns the ensembled action.
         """
         task = self._task_keys(batch)
         batch = {k: batch[k] for k in self.model.obs_keys}
@@ -310,6 +325,10 @@ class KDPPolicy(PreTrainedPolicy):
         if len(self._queues[ACTION]) == 0:
             if self.config.sampler_noise == "episode":
                 generator = self._episode_noise.generators(generator, next(iter(batch.values())).device)
+            if self._ensembler is not None:
+                plan = self.predict_action_chunk({**batch, **task}, noise=noise, generator=generator,
+                                                 n_actions=self.model.plan_length)
+                return self._ensembler.update(plan)
             actions = self.predict_action_chunk({**batch, **task}, noise=noise, generator=generator)
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()
