@@ -144,11 +144,15 @@ def test_lerobot_eval_on_kdp_driving_env(trained, batch_size, async_envs):
     ]
     if async_envs is not None:
         args.append(f"--eval.use_async_envs={async_envs}")
+    ensembled = async_envs == "false"  # docs/policy.md: temporal ensembling through lerobot-eval
+    if ensembled:
+        args.append("--policy.temporal_ensemble_coeff=0.01")
     log = _run("lerobot-eval", *args, cwd=trained["base"])
     assert "Traceback" not in log and "XDG_RUNTIME_DIR" not in log, log[-4000:]
     # the policy overrides given alongside --policy.path reached the loaded config
     assert "'noise_scheduler_type': 'DDIM'" in log and "'num_inference_steps': 10" in log
     assert f"'episode_length': {EVAL_STEPS}" in log and "'task': 'Roundabout-v0'" in log
+    assert ("'temporal_ensemble_coeff': 0.01" in log) == ensembled
 
     info = json.loads((out_dir / "eval_info.json").read_text())
     overall = info["overall"]
