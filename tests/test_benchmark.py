@@ -123,11 +123,7 @@ def test_paired_successes_match_episodes_by_scenario_and_seed():
 
 
 def test_noise_outcomes_pairs_the_replayed_run_with_the_fresh_one(tmp_path, capsys):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("noise_outcomes", Path(__file__).parents[1] / "scripts" / "noise_outcomes.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _script_module("noise_outcomes")
 
     def write(name, wins, seeds):
         episodes = [{"scenario": "InRamp", "seed": s, "success": s in wins, "crashed": s not in wins,
@@ -232,14 +228,18 @@ def test_policy_actor_passes_each_envs_task_string(shipped_checkpoint, tmp_path)
     assert seen[0] == [TASKS["InRamp"]] * 2 and seen[-1] == [TASKS["Roundabout"]] * 2
 
 
-def _seed_summary_module():
-    """scripts/seed_summary.py as a module (scripts/ is not a package)."""
+def _script_module(name: str):
+    """scripts/<name>.py as a module (scripts/ is not a package)."""
     import importlib.util
 
-    spec_ = importlib.util.spec_from_file_location("seed_summary", REPO_ROOT / "scripts" / "seed_summary.py")
+    spec_ = importlib.util.spec_from_file_location(name, REPO_ROOT / "scripts" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec_)
     spec_.loader.exec_module(mod)
     return mod
+
+
+def _seed_summary_module():
+    return _script_module("seed_summary")
 
 
 def test_seed_summary_means_spread_and_pooled_interval():
