@@ -60,9 +60,10 @@ def median_time(fn: Callable[[], object], repeats: int, warmup: int = 2, desc: s
     return statistics.median(times)
 
 
-#: The design docs/policy.md's tables measured: token routing and the linear observation map (the
-#: config defaults until the shipped design became the default; a call's kwargs override it).
-MEASURED_DESIGN = {"router_input": "token", "lidar_encoder": "linear"}
+#: The design docs/policy.md's tables measured: token routing, the linear observation map and no
+#: shared expert (the config defaults until the shipped designs became the defaults; a call's kwargs
+#: override it).
+MEASURED_DESIGN = {"router_input": "token", "lidar_encoder": "linear", "shared_expert_hidden_dim": 0}
 
 
 def kdp_policy(**kwargs) -> KDPPolicy:

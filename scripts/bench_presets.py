@@ -40,8 +40,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     feats = driving_features()
     rows = ["| preset | (n_emb, n_head, n_layer) | TP (M) | AP (M) | DDPM-100 ms | DDIM-10 ms |", "|---|---|---|---|---|---|"]
-    # The design of docs/results.md's table: token routing, linear observation map (the defaults then).
-    feats = {**feats, "router_input": "token", "lidar_encoder": "linear"}
+    # The design of docs/results.md's table: token routing, linear observation map, no shared expert
+    # (the defaults then).
+    feats = {**feats, "router_input": "token", "lidar_encoder": "linear", "shared_expert_hidden_dim": 0}
     for name in args.presets.split(","):
         cfg = KDPConfig(device="cpu", preset=name, **feats)
         counts = parameter_counts(cfg)

@@ -196,6 +196,23 @@ def test_temporal_ensembling_from_the_command_line(shipped_checkpoint, tmp_path)
     assert json.loads((tmp_path / "results.json").read_text())["summary"]["InRamp"]["episodes"] == 1
 
 
+def test_shipped_checkpoint_ensembles_unless_told_off(shipped_checkpoint, tmp_path):
+    """The shipped config.json sets temporal_ensemble_coeff 0.01, so every tool ensembles by default;
+    ``--temporal-ensemble-coeff off`` runs it without (a number would only change the weights)."""
+    import argparse
+
+    on = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDIM", 3)
+    assert on.policy.config.temporal_ensemble_coeff == 0.01 and on.policy._ensembler is not None
+    off = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDIM", 3, temporal_ensemble_coeff=bm.ENSEMBLE_OFF)
+    assert off.policy.config.temporal_ensemble_coeff is None and off.policy._ensembler is None
+    assert (bm.ensemble_coeff_arg(" OFF"), bm.ensemble_coeff_arg("none"), bm.ensemble_coeff_arg("0")) == ("off", "off", 0.0)
+    with pytest.raises(argparse.ArgumentTypeError, match="expected a number or 'off', got 'maybe'"):
+        bm.ensemble_coeff_arg("maybe")
+    assert bm.main(["--policy", str(shipped_checkpoint), "--scenarios", "InRamp", "--episodes", "1",
+                    "--max-episode-steps", "3", "--noise-scheduler", "DDIM", "--num-inference-steps", "3",
+                    "--temporal-ensemble-coeff", "off", "--no-progress", "--out", str(tmp_path)]) == 0
+
+
 def test_policy_actor_passes_each_envs_task_string(shipped_checkpoint, tmp_path):
     """The task routing design reads the task string at inference; kdp-benchmark (and kdp-analyze,
     DAgger recording) pass each env's, as lerobot-eval does. Without it such a checkpoint failed."""

@@ -269,7 +269,7 @@ def test_weight_that_does_not_fit_its_entry_raises():
     with torch.no_grad():
         net.layers[1].ffn.b1 = torch.nn.Parameter(torch.zeros(policy.config.n_experts, 7))
     with pytest.raises(native.LayoutError, match=r"kernel weight 'b1' \(ffn.b1\) has shape \(8, 7\), the layout says "
-                                                 r"\('N', 'hid'\) = \(8, 128\)"):
+                                                 r"\('N', 'hid'\) = \(8, 64\)"):
         native.pack(net, dims)
     missing = native.Weight("gate_t", "ffn.gate.weight", ("d", "N"), transpose=True)
     with pytest.raises(native.LayoutError, match="kernel weight 'gate_t': the module has no 'ffn.gate.weight'"):

@@ -93,7 +93,9 @@ def small_policy() -> KDPPolicy:
 def test_config_defaults_and_presets():
     cfg = make_config()
     assert (cfg.n_emb, cfg.n_head, cfg.n_layer) == PRESETS["small"] == (128, 2, 4)
-    assert cfg.expert_hidden_dim == 256
+    # Routed experts of n_emb beside a shared one of 2 * n_emb: Baseline-T's 4 * n_emb units per token.
+    assert (cfg.expert_hidden_dim, cfg.shared_expert_hidden_dim) == (128, 256)
+    assert cfg.top_k * cfg.expert_hidden_dim + cfg.shared_expert_hidden_dim == 4 * cfg.n_emb
     assert (cfg.horizon, cfg.n_action_steps, cfg.n_obs_steps) == (8, 1, 2)
     assert cfg.observation_delta_indices == [-1, 0]
     assert cfg.action_delta_indices == list(range(-1, 7))
@@ -119,8 +121,14 @@ def test_defaults_train_the_shipped_design():
     shipped = json.loads((Path(__file__).parents[1] / "checkpoints/kdp_small/config.json").read_text())
     cfg = make_config()
     for name in ("router_input", "lidar_encoder", "gamma_mi", "lambda_balance", "optimizer_lr", "preset",
-                 "n_experts", "top_k", "horizon", "n_obs_steps", "obs_stride", "n_action_steps"):
+                 "n_experts", "top_k", "expert_hidden_dim", "shared_expert_hidden_dim", "horizon", "n_obs_steps",
+                 "obs_stride", "n_action_steps"):
         assert getattr(cfg, name) == shipped[name], name
+    # Temporal ensembling is an inference setting: LeRobot's default (None, as ACT's) for training,
+    # set in the shipped checkpoint's config.json.
+    assert cfg.temporal_ensemble_coeff is None and shipped["temporal_ensemble_coeff"] == 0.01
+    # The paper's MoE (no shared expert) keeps its 2 * n_emb experts; the dense twin has no shared expert.
+    assert (make_config(shared_expert_hidden_dim=0).expert_hidden_dim, make_config(use_moe=False).shared_expert_hidden_dim) == (256, 0)
     # The defaults resolve by what the policy has: no router without experts, no ring without a LiDAR
     # of 4k rays; the resolved value is what config.json keeps.
     assert make_config(use_moe=False).router_input == "token"
@@ -138,16 +146,18 @@ def test_defaults_train_the_shipped_design():
         KDPDenoiser(KDPConfig(device="cpu"), 264, 2)
 
 
-@pytest.mark.parametrize("missing", [("router_input", "lidar_encoder"), ("lidar_encoder",)])
+@pytest.mark.parametrize("missing", [("router_input", "lidar_encoder"), ("lidar_encoder",), ("shared_expert_hidden_dim",),
+                                     ("router_input", "lidar_encoder", "shared_expert_hidden_dim")])
 def test_config_saved_before_a_field_loads_as_it_was(tmp_path, missing):
-    """A config.json written before ``router_input`` / ``lidar_encoder`` existed trained token
-    routing and the linear LiDAR map; loading it must not give it today's defaults (scene routing
-    has the same tensor shapes, so LeRobot's non-strict load would take the weights silently)."""
+    """A config.json written before ``router_input`` / ``lidar_encoder`` / ``shared_expert_hidden_dim``
+    existed trained token routing, the linear LiDAR map and no shared expert; loading it must not give
+    it today's defaults (scene routing has the same tensor shapes, so LeRobot's non-strict load would
+    take the weights silently)."""
     import json
 
     from lerobot.configs.policies import PreTrainedConfig
 
-    policy = KDPPolicy(make_config(router_input="token", lidar_encoder="linear"))
+    policy = KDPPolicy(make_config(router_input="token", lidar_encoder="linear", shared_expert_hidden_dim=0))
     policy.save_pretrained(tmp_path)
     saved = json.loads((tmp_path / "config.json").read_text())
     for name in missing:
@@ -156,6 +166,7 @@ def test_config_saved_before_a_field_loads_as_it_was(tmp_path, missing):
     for config in (KDPConfig.from_pretrained(tmp_path), None):
         loaded = KDPPolicy.from_pretrained(tmp_path, config=config)
         assert (loaded.config.router_input, loaded.config.lidar_encoder) == ("token", "linear")
+        assert (loaded.config.shared_expert_hidden_dim, loaded.config.expert_hidden_dim) == (0, 256)
     # lerobot-eval parses with the base class (today's defaults) and hands the config to the
     # policy, which upgrades it in place before building the model.
     parsed = PreTrainedConfig.from_pretrained(tmp_path)
@@ -166,7 +177,8 @@ def test_config_saved_before_a_field_loads_as_it_was(tmp_path, missing):
     # A field the file holds is never touched, whatever its value.
     full = tmp_path / "full"
     KDPPolicy(make_config()).save_pretrained(full)
-    assert KDPPolicy.from_pretrained(full).config.router_input == "scene"
+    full_config = KDPPolicy.from_pretrained(full).config
+    assert (full_config.router_input, full_config.shared_expert_hidden_dim) == ("scene", 256)
 
 
 @pytest.mark.parametrize(
@@ -346,8 +358,9 @@ def test_preset_shapes(preset):
 
 def test_shared_expert_config_and_counts():
     """A shared expert (every token runs it) counts as activated; validation names the problem."""
-    plain = parameter_counts(make_config())
+    plain = parameter_counts(make_config(shared_expert_hidden_dim=0))  # the paper's MoE
     shared = parameter_counts(make_config(expert_hidden_dim=128, shared_expert_hidden_dim=256))
+    assert parameter_counts(make_config()) == shared  # the default since 2026-12-18
     d, layers = 128, 4
     ffn = 2 * d * 256 + 256 + d  # the shared expert: as wide as one routed expert of the default size
     narrow_expert = 2 * d * 128 + 128 + d
@@ -366,10 +379,10 @@ def test_shared_expert_config_and_counts():
 
 def test_parameter_counts():
     # The paper's counts: diffusion_policy's linear observation map (the ring encoder adds ~0.2 M).
-    counts = {p: parameter_counts(make_config(preset=p, lidar_encoder="linear")) for p in PRESETS}
+    counts = {p: parameter_counts(make_config(preset=p, lidar_encoder="linear", shared_expert_hidden_dim=0)) for p in PRESETS}
     dense = {p: parameter_counts(make_config(preset=p, use_moe=False, lidar_encoder="linear")) for p in PRESETS}
     for p, c in counts.items():
-        cfg = make_config(preset=p, lidar_encoder="linear")
+        cfg = make_config(preset=p, lidar_encoder="linear", shared_expert_hidden_dim=0)
         expert = 2 * cfg.n_emb * cfg.expert_hidden_dim + cfg.expert_hidden_dim + cfg.n_emb
         assert c["total"] - c["activated"] == cfg.n_layer * (cfg.n_experts - cfg.top_k) * expert
         # Dense twin (FFN width top_k * expert hidden) activates as many parameters, except the router

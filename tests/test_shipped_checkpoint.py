@@ -36,10 +36,13 @@ def shipped_vs_random(shipped_checkpoint):
 def test_shipped_checkpoint_is_the_documented_model(shipped_vs_random):
     actor, _, _ = shipped_vs_random
     assert actor.name == "kdp" and actor.config.preset == "small" and actor.config.use_moe
-    # docs/results.md, "Expert specialization of the shipped checkpoint": scene routing with the
-    # weak MI term and the ring LiDAR encoder, trained on the round-1 smooth DAgger data.
+    # docs/results.md, "The shipped checkpoint": scene routing with the weak MI term, the ring LiDAR
+    # encoder and a shared expert beside eight narrow ones, trained on twice the smooth DART data,
+    # driving with temporal ensembling.
     assert actor.config.router_input == "scene" and actor.config.lidar_encoder == "ring"
     assert actor.config.gamma_mi == 0.1 and actor.config.lambda_balance == 0.01
+    assert (actor.config.expert_hidden_dim, actor.config.shared_expert_hidden_dim) == (128, 256)
+    assert actor.config.temporal_ensemble_coeff == 0.01 and actor.policy._ensembler is not None
     assert actor.config.noise_scheduler_type == "DDIM" and actor.config.num_inference_steps == 10
 
 

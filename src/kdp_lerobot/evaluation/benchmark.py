@@ -134,13 +134,28 @@ class PolicyActor:
         return action.cpu().numpy().reshape(len(obs_list), -1)
 
 
+#: ``--temporal-ensemble-coeff off``: no temporal ensembling, whatever the checkpoint's config says.
+ENSEMBLE_OFF = "off"
+
+
+def ensemble_coeff_arg(text: str) -> float | str:
+    """``--temporal-ensemble-coeff``: a float (ACT's weight exponent), or ``off``."""
+    if text.strip().lower() in (ENSEMBLE_OFF, "none"):
+        return ENSEMBLE_OFF
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'off', got {text!r}") from None
+
+
 def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | None = None,
                       num_inference_steps: int | None = None, require_type: str | None = None,
                       sampler_noise: str | None = None, sampler_temperature: float | None = None,
-                      temporal_ensemble_coeff: float | None = None) -> PolicyActor:
+                      temporal_ensemble_coeff: float | str | None = None) -> PolicyActor:
     """A checkpoint directory as an actor, with the sampler overrides the CLIs offer
     (``sampler_noise``, ``sampler_temperature``: kdp only, see ``KDPConfig``;
-    ``temporal_ensemble_coeff``: kdp and act).
+    ``temporal_ensemble_coeff``: kdp and act; :data:`ENSEMBLE_OFF` runs a checkpoint that sets it
+    without ensembling).
 
     Raises :class:`~kdp_lerobot.evaluation.checkpoint.CheckpointError` (a ``ValueError``) naming the
     problem when the folder is not a pretrained_model that fits the driving env.
@@ -160,7 +175,7 @@ def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | Non
     if temporal_ensemble_coeff is not None:
         if config["type"] != "kdp" and "temporal_ensemble_coeff" not in config:  # kdp: older checkpoints lack it
             raise ValueError(f"--temporal-ensemble-coeff: a {config['type']!r} policy has no temporal ensembling")
-        overrides["temporal_ensemble_coeff"] = temporal_ensemble_coeff
+        overrides["temporal_ensemble_coeff"] = None if temporal_ensemble_coeff == ENSEMBLE_OFF else temporal_ensemble_coeff
     for flag, key, value in (("--sampler-noise", "sampler_noise", sampler_noise),
                              ("--sampler-temperature", "sampler_temperature", sampler_temperature)):
         if value is not None:
@@ -312,9 +327,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="kdp: fresh noise at every decision, or the episode's first draws replayed (default: the checkpoint's)")
     p.add_argument("--sampler-temperature", type=float, default=None,
                    help="kdp, DDIM: scale of the initial noise (0: one deterministic action per history; default: the checkpoint's)")
-    p.add_argument("--temporal-ensemble-coeff", type=float, default=None,
+    p.add_argument("--temporal-ensemble-coeff", type=ensemble_coeff_arg, default=None, metavar="COEFF|off",
                    help="kdp, act: execute the weighted mean of the running plans' actions for this step "
-                        "(ACT's temporal ensembling; default: the checkpoint's, none)")
+                        "(ACT's temporal ensembling); 'off': without it, also where the checkpoint sets it "
+                        "(default: the checkpoint's; the shipped KDP-small: 0.01)")
     p.add_argument("--out", default=None, help="directory for results.json and results.md")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)

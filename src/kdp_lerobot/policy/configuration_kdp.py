@@ -37,7 +37,7 @@ SAMPLER_NOISE = ("fresh", "episode")
 #: Fields added after the first release whose default is not what a ``config.json`` without them
 #: meant. Every saved config holds all fields of its version, so a file without one of these was
 #: written before the field existed and trained with this value (:func:`upgrade_saved_config`).
-LEGACY_VALUES: dict[str, str] = {"router_input": "token", "lidar_encoder": "linear"}
+LEGACY_VALUES: dict[str, object] = {"router_input": "token", "lidar_encoder": "linear", "shared_expert_hidden_dim": 0}
 
 
 def upgrade_saved_config(config: KDPConfig, saved: dict) -> list[str]:
@@ -178,13 +178,14 @@ class KDPConfig(PreTrainedConfig):
     n_experts: int = 8
     #: Experts each token is routed to (paper: K = 2).
     top_k: int = 2
-    #: Hidden width of one expert. None: 2 * n_emb (the authors' choice).
+    #: Hidden width of one expert. None: ``n_emb`` beside a shared expert, else 2 * n_emb (the
+    #: authors' choice); either way a token activates Baseline-T's 4 * n_emb FFN units.
     expert_hidden_dim: int | None = None
     #: Hidden width of a shared expert that every token runs beside its k routed ones (DeepSeekMoE's
     #: shared expert: knowledge common to all scenarios lives there once, the routed experts keep
-    #: what differs). 0 (the default): none, the paper's MoE. With ``expert_hidden_dim = n_emb`` and
-    #: this at ``2 * n_emb`` a token activates as many FFN parameters as Baseline-T's dense block.
-    shared_expert_hidden_dim: int = 0
+    #: what differs). None (the default): 2 * n_emb with experts (the shipped design,
+    #: docs/results.md "Temporal ensembling over three seeds"), 0 without; 0: none, the paper's MoE.
+    shared_expert_hidden_dim: int | None = None
     #: Activation inside experts / the dense FFN: "silu" (default; Mixtral's choice and 3-4x cheaper
     #: than erf-GELU on a CPU at a handful of tokens), "gelu" (diffusion_policy's) or "relu".
     ffn_activation: str = "silu"
@@ -318,15 +319,17 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(
                 f"top_k ({self.top_k}) must be between 1 and n_experts ({self.n_experts})."
             )
-        if self.expert_hidden_dim is None:
-            self.expert_hidden_dim = 2 * self.n_emb
-        if self.expert_hidden_dim <= 0:
-            raise ValueError(f"expert_hidden_dim must be positive. Got {self.expert_hidden_dim}.")
+        if self.shared_expert_hidden_dim is None:
+            self.shared_expert_hidden_dim = 2 * self.n_emb if self.use_moe else 0
         if isinstance(self.shared_expert_hidden_dim, bool) or not isinstance(self.shared_expert_hidden_dim, int) \
                 or self.shared_expert_hidden_dim < 0:
             raise ValueError(f"shared_expert_hidden_dim must be an integer >= 0. Got {self.shared_expert_hidden_dim!r}.")
         if self.shared_expert_hidden_dim and not self.use_moe:
             raise ValueError("shared_expert_hidden_dim > 0 needs use_moe=True (the dense FFN is shared already).")
+        if self.expert_hidden_dim is None:
+            self.expert_hidden_dim = self.n_emb if self.shared_expert_hidden_dim else 2 * self.n_emb
+        if self.expert_hidden_dim <= 0:
+            raise ValueError(f"expert_hidden_dim must be positive. Got {self.expert_hidden_dim}.")
         if self.ffn_activation not in _ACTIVATIONS:
             raise ValueError(
                 f"ffn_activation must be one of {list(_ACTIVATIONS)}. Got {self.ffn_activation!r}."
