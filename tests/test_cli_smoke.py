@@ -162,8 +162,11 @@ def test_lerobot_eval_on_kdp_driving_env(trained, batch_size, async_envs):
     assert task["task_group"] == "kdp_driving"
     assert len(metrics["sum_rewards"]) == len(metrics["successes"]) == n_episodes
     # 10 decisions cannot reach the goal: no success, and each return is 10 steps of progress + speed
+    # (at most 2.5 a step). A policy trained for 4 steps may steer against its route (a return a
+    # little below 0) or crash (-5), but not all of its episodes go nowhere.
     assert overall["pc_success"] == 0.0 and not any(metrics["successes"])
-    assert all(0.0 < r < EVAL_STEPS * 2.5 for r in metrics["sum_rewards"]), metrics["sum_rewards"]
+    assert all(-5.0 - EVAL_STEPS < r < EVAL_STEPS * 2.5 for r in metrics["sum_rewards"]), metrics["sum_rewards"]
+    assert max(metrics["sum_rewards"]) > 1.0, metrics["sum_rewards"]
     # lerobot-eval renders up to 10 episodes into <output_dir>/videos when not recording
     assert len(overall["video_paths"]) == n_episodes
     for path in overall["video_paths"]:

@@ -136,6 +136,8 @@ class PolicyActor:
 
 #: ``--temporal-ensemble-coeff off``: no temporal ensembling, whatever the checkpoint's config says.
 ENSEMBLE_OFF = "off"
+#: Policy types whose config has ``temporal_ensemble_coeff`` (LeRobot's ACT, and ours).
+ENSEMBLING_TYPES = ("kdp", "act")
 
 
 def ensemble_coeff_arg(text: str) -> float | str:
@@ -173,7 +175,7 @@ def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | Non
             raise ValueError(f"--num-inference-steps: a {config['type']!r} policy has no diffusion sampler")
         overrides["num_inference_steps"] = num_inference_steps
     if temporal_ensemble_coeff is not None:
-        if config["type"] != "kdp" and "temporal_ensemble_coeff" not in config:  # kdp: older checkpoints lack it
+        if config["type"] not in ENSEMBLING_TYPES:  # by type: older kdp checkpoints lack the field
             raise ValueError(f"--temporal-ensemble-coeff: a {config['type']!r} policy has no temporal ensembling")
         overrides["temporal_ensemble_coeff"] = None if temporal_ensemble_coeff == ENSEMBLE_OFF else temporal_ensemble_coeff
     for flag, key, value in (("--sampler-noise", "sampler_noise", sampler_noise),
