@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 
 from kdp_lerobot.policy import PRESETS, KDPConfig
-from kdp_lerobot.policy.configuration_kdp import driving_features
+from kdp_lerobot.policy.configuration_kdp import LEGACY_VALUES, driving_features
 from kdp_lerobot.policy.modeling_kdp import KDPPolicy, parameter_counts
 from kdp_lerobot.policy.moe import SparseMoE
 
@@ -60,10 +60,10 @@ def median_time(fn: Callable[[], object], repeats: int, warmup: int = 2, desc: s
     return statistics.median(times)
 
 
-#: The design docs/policy.md's tables measured: token routing, the linear observation map and no
-#: shared expert (the config defaults until the shipped designs became the defaults; a call's kwargs
-#: override it).
-MEASURED_DESIGN = {"router_input": "token", "lidar_encoder": "linear", "shared_expert_hidden_dim": 0}
+#: The design docs/policy.md's tables measured: the config defaults before the designs existed
+#: (token routing, the linear observation map, no shared expert), i.e. the values a config.json
+#: written then loads with; a call's kwargs override it.
+MEASURED_DESIGN = dict(LEGACY_VALUES)
 
 
 def kdp_policy(**kwargs) -> KDPPolicy:

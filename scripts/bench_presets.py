@@ -15,7 +15,7 @@ import time
 import torch
 
 from kdp_lerobot import spec
-from kdp_lerobot.policy.configuration_kdp import PRESETS, KDPConfig, driving_features
+from kdp_lerobot.policy.configuration_kdp import LEGACY_VALUES, PRESETS, KDPConfig, driving_features
 from kdp_lerobot.policy.modeling_kdp import KDPPolicy, parameter_counts
 
 
@@ -40,9 +40,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     feats = driving_features()
     rows = ["| preset | (n_emb, n_head, n_layer) | TP (M) | AP (M) | DDPM-100 ms | DDIM-10 ms |", "|---|---|---|---|---|---|"]
-    # The design of docs/results.md's table: token routing, linear observation map, no shared expert
-    # (the defaults then).
-    feats = {**feats, "router_input": "token", "lidar_encoder": "linear", "shared_expert_hidden_dim": 0}
+    # The design of docs/results.md's table: the defaults then (token routing, linear observation
+    # map, no shared expert), which are the values a config.json of that time loads with.
+    feats = {**feats, **LEGACY_VALUES}
     for name in args.presets.split(","):
         cfg = KDPConfig(device="cpu", preset=name, **feats)
         counts = parameter_counts(cfg)

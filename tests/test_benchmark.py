@@ -255,15 +255,11 @@ def _script_module(name: str):
     return mod
 
 
-def _seed_summary_module():
-    return _script_module("seed_summary")
-
-
 def test_seed_summary_means_spread_and_pooled_interval():
     """scripts/seed_summary.py: mean and sample sd over seeds, and the pooled Wilson interval, by hand."""
     from kdp_lerobot.evaluation.metrics import wilson_interval
 
-    mod = _seed_summary_module()
+    mod = _script_module("seed_summary")
 
     def result(success, collision):
         return {"summary": {"InRamp": {"episodes": 10, "success_rate": success, "collision_rate": collision}}}
@@ -279,7 +275,7 @@ def test_seed_summary_means_spread_and_pooled_interval():
 def test_seed_summary_reads_folders_and_results_files(tmp_path):
     """A seed is a kdp-benchmark --out folder or its results.json (docs/results keeps copies); a
     missing one is named."""
-    mod = _seed_summary_module()
+    mod = _script_module("seed_summary")
     result = {"summary": {"InRamp": {"episodes": 10, "success_rate": 0.9, "collision_rate": 0.1}}}
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "results.json").write_text(json.dumps(result))
@@ -293,7 +289,7 @@ def test_seed_summary_reads_folders_and_results_files(tmp_path):
 
 def test_seed_summary_compares_two_models_over_seeds():
     """The two-model table: difference of seed means, pairings won, exact permutation p by hand."""
-    mod = _seed_summary_module()
+    mod = _script_module("seed_summary")
     # Three seeds each, every one of A above every one of B: 2 of the 20 splits are as extreme.
     assert mod.permutation_p([0.9, 1.0, 0.95], [0.5, 0.6, 0.55]) == pytest.approx(0.1)
     assert mod.permutation_p([0.8, 0.6], [0.6, 0.8]) == 1.0
@@ -311,7 +307,7 @@ def test_seed_summary_compares_two_models_over_seeds():
 
 def test_seed_summary_paired_settings_of_the_same_checkpoints(tmp_path, capsys):
     """--paired: seed k against seed k, and the exact McNemar p of the discordant episodes by hand."""
-    mod = _seed_summary_module()
+    mod = _script_module("seed_summary")
     assert mod.mcnemar_p(0, 0) == 1.0
     assert mod.mcnemar_p(3, 0) == pytest.approx(2 / 8)  # 2 * P(X <= 0), X ~ Bin(3, 1/2)
     assert mod.mcnemar_p(1, 4) == pytest.approx(2 * 6 / 32)  # 2 * P(X <= 1), X ~ Bin(5, 1/2)

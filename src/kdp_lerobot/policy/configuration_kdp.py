@@ -184,7 +184,7 @@ class KDPConfig(PreTrainedConfig):
     #: Hidden width of a shared expert that every token runs beside its k routed ones (DeepSeekMoE's
     #: shared expert: knowledge common to all scenarios lives there once, the routed experts keep
     #: what differs). None (the default): 2 * n_emb with experts (the shipped design,
-    #: docs/results.md "Temporal ensembling over three seeds"), 0 without; 0: none, the paper's MoE.
+    #: docs/results.md "The shipped checkpoint"), 0 without; 0: none, the paper's MoE.
     shared_expert_hidden_dim: int | None = None
     #: Activation inside experts / the dense FFN: "silu" (default; Mixtral's choice and 3-4x cheaper
     #: than erf-GELU on a CPU at a handful of tokens), "gelu" (diffusion_policy's) or "relu".
