@@ -7,6 +7,7 @@ follow.
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
 
 import numpy as np
@@ -162,8 +163,6 @@ def task_of(scenario: str) -> str:
 
 def scenarios_arg(text: str) -> list[str]:
     """``argparse`` type for ``--scenarios``: the same spellings and the same error in every CLI."""
-    import argparse
-
     try:
         return parse_scenarios(text)
     except ValueError as err:
@@ -173,8 +172,6 @@ def scenarios_arg(text: str) -> list[str]:
 def threads_arg(text: str) -> int:
     """``argparse`` type for ``--threads`` (torch's thread count), the same in every CLI: a whole number
     >= 1. Zero is refused rather than read as "torch's default", which leaving the flag out already means."""
-    import argparse
-
     try:
         n = int(text)
     except ValueError:
@@ -182,6 +179,17 @@ def threads_arg(text: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
     return n
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """argparse's defaults formatter for every CLI, without the noise: no "(default: None)" or
+    "(default: False)", and no second default where the help text already names one."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is None or action.default is False or action.required:
+            return text
+        return super()._get_help_string(action)
 
 
 SCENARIOS_HELP = f"'all' or a comma list of {', '.join(SCENARIOS)} (any case, e.g. in_ramp or InRamp-v0)"

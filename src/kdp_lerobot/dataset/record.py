@@ -601,7 +601,7 @@ def main(argv: list[str] | None = None) -> int:
     from kdp_lerobot.expert import EXPERT_STYLES  # the style names (light: no LeRobot, no torch)
 
     p = argparse.ArgumentParser(prog="kdp-record", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=spec.HelpFormatter)
     p.add_argument("--root", required=True, help="dataset directory to create (must not exist, unless --overwrite)")
     p.add_argument("--repo-id", default="local/kdp_driving", help="dataset repo id (user/name)")
     p.add_argument("--scenarios", type=spec.scenarios_arg, default="all", help=spec.SCENARIOS_HELP)

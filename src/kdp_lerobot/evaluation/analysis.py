@@ -357,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     from kdp_lerobot.evaluation.benchmark import ROUTE, load_policy_actor, scenarios_arg
 
     p = argparse.ArgumentParser(prog="kdp-analyze", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=spec.HelpFormatter)
     p.add_argument("--policy", required=True, help="a kdp pretrained_model directory")
     p.add_argument("--scenarios", type=scenarios_arg, default="all",
                    help=spec.SCENARIOS_HELP + "; or Route, continuous routes (activation along the blocks)")

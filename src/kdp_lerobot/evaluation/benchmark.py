@@ -311,7 +311,7 @@ def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="kdp-benchmark", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=spec.HelpFormatter)
     p.add_argument("--policy", required=True, help="a pretrained_model directory, 'expert' or 'rpid'")
     p.add_argument("--label", default=None, help="name in the tables (default: the policy type)")
     p.add_argument("--scenarios", type=scenarios_arg, default="all",

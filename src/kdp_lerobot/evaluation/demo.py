@@ -19,7 +19,7 @@ DEFAULT_POLICY = "checkpoints/kdp_small"
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="kdp-demo", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=spec.HelpFormatter)
     p.add_argument("--policy", default=DEFAULT_POLICY, help="a kdp pretrained_model directory")
     p.add_argument("--episodes", type=int, default=3, help="evaluation episodes per scenario")
     p.add_argument("--noise-scheduler", choices=["DDPM", "DDIM"], default="DDIM",

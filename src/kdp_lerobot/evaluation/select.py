@@ -80,7 +80,7 @@ def markdown(rows: list[dict], best_step: int, scenarios: list[str], seeds: str)
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="kdp-select", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=spec.HelpFormatter)
     p.add_argument("--run", required=True, help="a training run's output folder (the one holding checkpoints/)")
     p.add_argument("--scenarios", type=spec.scenarios_arg, default="all", help=spec.SCENARIOS_HELP)
     p.add_argument("--episodes", type=int, default=20, help="validation episodes per scenario and checkpoint")

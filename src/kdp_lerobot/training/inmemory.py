@@ -509,7 +509,7 @@ def _interrupt(signum, frame):
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="kdp-train", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=spec.HelpFormatter)
     keep = argparse.SUPPRESS  # left out: the default, or with --resume the saved run's value
     p.add_argument("--dataset-root", default=keep, help="required unless --resume")
     p.add_argument("--repo-id", default=keep, help="default: local/<root folder name>")
