@@ -1,6 +1,6 @@
 """Why a policy's episodes fail: classify every failed held-out episode by what happened.
 
-    .venv/bin/python scripts/failure_modes.py --policy checkpoints/kdp_small --episodes 30 --out docs/results/failures_kdp_small.json
+    .venv/bin/python scripts/failure_modes.py --policy checkpoints/kdp_small --episodes 100 --scenarios Intersection,Roundabout --out docs/results/failures_kdp_small_junctions.json
 
 Runs one env per episode (seed 100000 + i, the benchmark's evaluation seeds; the sampler's noise
 seeded with the episode seed), DDIM-10 unless told otherwise. A crash is classified from the pose
@@ -13,9 +13,11 @@ of the car that was hit, in the ego's frame at the moment of the crash:
   merge into the ring or onto the main road);
 * crossing: any other relative heading (a conflict with crossing or oncoming traffic);
 
-and every failure also records the ego's speed, route position and braking at the end. Episodes here
-are not the batched benchmark's trajectories (a different noise stream), so the rates are a second,
-independent estimate, not a breakdown of kdp-benchmark's table.
+and every failure also records the ego's speed, route position and braking at the end. Every
+episode's sampler generator is seeded with its seed, as in kdp-benchmark, so on the same CPU and
+thread count these are the benchmark's own episodes (the same failures; docs/results.md checks it
+for the shipped checkpoint) and the table is a breakdown of its failures. The policy runs with its
+checkpoint's settings (the shipped one: temporal ensembling).
 """
 
 from __future__ import annotations
