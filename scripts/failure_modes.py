@@ -17,7 +17,8 @@ and every failure also records the ego's speed, route position and braking at th
 episode's sampler generator is seeded with its seed, as in kdp-benchmark, so on the same CPU and
 thread count these are the benchmark's own episodes (the same failures; docs/results.md checks it
 for the shipped checkpoint) and the table is a breakdown of its failures. The policy runs with its
-checkpoint's settings (the shipped one: temporal ensembling).
+checkpoint's settings (the shipped one: temporal ensembling) unless ``--temporal-ensemble-coeff``
+says otherwise.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from tqdm import tqdm
 
 import kdp_lerobot  # noqa: F401  (registers the envs)
 from kdp_lerobot import spec
-from kdp_lerobot.evaluation.benchmark import load_policy_actor, run_wave
+from kdp_lerobot.evaluation.benchmark import ensemble_coeff_arg, load_policy_actor, run_wave
 from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
 
 
@@ -66,12 +67,15 @@ def main() -> None:
     p.add_argument("--scenarios", type=spec.scenarios_arg, default="all", help=spec.SCENARIOS_HELP)
     p.add_argument("--noise-scheduler", default="DDIM")
     p.add_argument("--num-inference-steps", type=int, default=10)
+    p.add_argument("--temporal-ensemble-coeff", type=ensemble_coeff_arg, default=None, metavar="COEFF|off",
+                   help="as in kdp-benchmark (default: the checkpoint's)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="write the per-episode records as JSON")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     try:
-        actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps)
+        actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps,
+                                  temporal_ensemble_coeff=args.temporal_ensemble_coeff)
     except ValueError as err:
         p.exit(2, f"{p.prog}: error: {err}\n")
     records = []
@@ -102,7 +106,10 @@ def main() -> None:
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"policy": args.policy, "episodes_per_scenario": args.episodes,
-                       "sampler": f"{args.noise_scheduler}-{args.num_inference_steps}", "failures": records}, f, indent=1)
+                       "sampler": f"{args.noise_scheduler}-{args.num_inference_steps}",
+                       "temporal_ensemble_coeff": "the checkpoint's" if args.temporal_ensemble_coeff is None
+                       else args.temporal_ensemble_coeff,
+                       "failures": records}, f, indent=1)
 
 
 if __name__ == "__main__":
