@@ -1,0 +1,119 @@
+"""Does a policy brake as its teacher would? The expert's label along the policy's own trajectory.
+
+    .venv/bin/python scripts/braking_probe.py --policy checkpoints/kdp_small --scenario Intersection --seed 100056
+    .venv/bin/python scripts/braking_probe.py --dataset-root outputs/data_smooth_r2x
+
+With ``--policy``: the checkpoint drives one held-out episode exactly as ``kdp-benchmark`` would (its
+own settings, the sampler seeded with the episode seed, DDIM-10 by default), and at every decision
+the rule expert (smooth style, the labeler of the training data) says what it would do in that
+state, as DAgger would label it. Each printed row: the step, the ego's route position and speed,
+the nearest car ahead in the ego's lane (in line within 1.5 m laterally, as in failure_modes.py:
+its distance centre to centre and its speed), then the policy's and the expert's accelerator
+``a2`` (brake below 0, full brake at -1). Rows start at ``--from-s`` metres and come every
+``--every`` decisions; the last row is the end of the episode.
+
+With ``--dataset-root``: how often the dataset's labels brake hard (``a2`` below -0.5 and below
+-0.9), per scenario: the share of frames a policy sees such a label in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+from pathlib import Path
+
+import numpy as np
+
+from kdp_lerobot import spec
+
+
+def leader(scene) -> tuple[float, float] | None:
+    """(distance ahead, speed) of the nearest car in line ahead of the ego, or None."""
+    e, cars = scene.ego, scene.cars
+    cos, sin = np.cos(e.heading), np.sin(e.heading)
+    best = None
+    for i in range(len(cars.speed)):
+        rel = cars.pos[i] - e.pos
+        forward, left = rel[0] * cos + rel[1] * sin, -rel[0] * sin + rel[1] * cos
+        if forward > 0 and abs(left) < 1.5 and (best is None or forward < best[0]):
+            best = (float(forward), float(cars.speed[i]))
+    return best
+
+
+def trace(args) -> None:
+    import gymnasium as gym
+    import torch
+
+    import kdp_lerobot  # noqa: F401  (registers the envs)
+    from kdp_lerobot.evaluation.benchmark import ExpertActor, load_policy_actor
+
+    torch.set_num_threads(args.threads)
+    actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps)
+    expert = ExpertActor("smooth")
+    env = gym.make(spec.env_id(args.scenario))
+    actor.reset([args.seed])
+    obs, _ = env.reset(seed=args.seed)
+    print(f"{args.policy} in {args.scenario}, seed {args.seed}\n")
+    print("| step | s (m) | speed (m/s) | car ahead: gap (m), speed (m/s) | policy a2 | expert a2 |")
+    print("|---|---|---|---|---|---|")
+    step, done, row = 0, False, None
+    while not done:
+        label = expert.act([env], [obs])[0]
+        action = actor.act([env], [obs])[0]
+        scene = env.unwrapped.scene()
+        ahead = leader(scene)
+        row = (f"| {step} | {scene.ego.s:.1f} | {scene.ego.speed:.2f} | "
+               f"{'-' if ahead is None else f'{ahead[0]:.1f}, {ahead[1]:.2f}'} | {action[1]:+.2f} | {label[1]:+.2f} |")
+        if scene.ego.s >= args.from_s and step % args.every == 0:
+            print(row)
+            row = None
+        obs, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        step += 1
+    if row is not None:
+        print(row)
+    print(f"\nend: {'success' if info['is_success'] else info.get('termination') or 'time limit'} after {step} decisions")
+    env.close()
+
+
+def label_stats(root: str) -> None:
+    import pyarrow.parquet as pq
+
+    files = sorted(glob.glob(str(Path(root) / "data" / "*" / "*.parquet")))
+    if not files:
+        raise SystemExit(f"braking_probe: no data/*/*.parquet under {root} (a LeRobot v3.0 dataset root?)")
+    # one thread: pyarrow's reader threads can abort the interpreter at exit in a short script
+    tables = [pq.read_table(f, columns=["action", "scenario_index"], use_threads=False) for f in files]
+    a2 = np.concatenate([np.asarray(t.column("action").to_pylist(), dtype=np.float32)[:, 1] for t in tables])
+    k = np.concatenate([np.asarray(t.column("scenario_index").to_pylist()).astype(int).ravel() for t in tables])
+    print(f"{root}: labels that brake hard\n")
+    print("| scenario | frames | a2 < -0.5 | a2 < -0.9 |")
+    print("|---|---|---|---|")
+    for i, scenario in enumerate(spec.SCENARIOS):
+        m = k == i
+        if m.any():
+            print(f"| {scenario} | {int(m.sum())} | {(a2[m] < -0.5).mean():.4f} | {(a2[m] < -0.9).mean():.4f} |")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=spec.HelpFormatter)
+    p.add_argument("--policy", help="a pretrained_model directory: trace one episode")
+    p.add_argument("--scenario", type=spec.scenario_name, default="Intersection")
+    p.add_argument("--seed", type=int, default=100056, help="the episode's seed (held-out seeds start at 100000)")
+    p.add_argument("--from-s", type=float, default=60.0, help="print rows from this route position (m)")
+    p.add_argument("--every", type=int, default=3, help="print every n-th decision")
+    p.add_argument("--noise-scheduler", default="DDIM")
+    p.add_argument("--num-inference-steps", type=int, default=10)
+    p.add_argument("--threads", type=spec.threads_arg, default=1)
+    p.add_argument("--dataset-root", help="a LeRobot dataset root: the share of hard-braking labels")
+    args = p.parse_args()
+    if not args.policy and not args.dataset_root:
+        p.error("give --policy (trace an episode) or --dataset-root (label statistics)")
+    if args.dataset_root:
+        label_stats(args.dataset_root)
+    if args.policy:
+        trace(args)
+
+
+if __name__ == "__main__":
+    main()
