@@ -7,8 +7,8 @@ With ``--policy``: the checkpoint drives one held-out episode exactly as ``kdp-b
 own settings, the sampler seeded with the episode seed, DDIM-10 by default), and at every decision
 the rule expert (smooth style, the labeler of the training data) says what it would do in that
 state, as DAgger would label it. Each printed row: the step, the ego's route position and speed,
-the nearest car ahead in the ego's lane (in line within 1.5 m laterally, as in failure_modes.py:
-its distance centre to centre and its speed), then the policy's and the expert's accelerator
+the leader the expert follows (``SceneView.leader()``: the nearest car on the ego's path within
+60 m, its gap bumper to bumper along the path and its speed), then the policy's and the expert's accelerator
 ``a2`` (brake below 0, full brake at -1). Rows start at ``--from-s`` metres and come every
 ``--every`` decisions; the last row is the end of the episode.
 
@@ -27,19 +27,6 @@ import numpy as np
 from kdp_lerobot import spec
 
 
-def leader(scene) -> tuple[float, float] | None:
-    """(distance ahead, speed) of the nearest car in line ahead of the ego, or None."""
-    e, cars = scene.ego, scene.cars
-    cos, sin = np.cos(e.heading), np.sin(e.heading)
-    best = None
-    for i in range(len(cars.speed)):
-        rel = cars.pos[i] - e.pos
-        forward, left = rel[0] * cos + rel[1] * sin, -rel[0] * sin + rel[1] * cos
-        if forward > 0 and abs(left) < 1.5 and (best is None or forward < best[0]):
-            best = (float(forward), float(cars.speed[i]))
-    return best
-
-
 def trace(args) -> None:
     import gymnasium as gym
     import torch
@@ -54,16 +41,16 @@ def trace(args) -> None:
     actor.reset([args.seed])
     obs, _ = env.reset(seed=args.seed)
     print(f"{args.policy} in {args.scenario}, seed {args.seed}\n")
-    print("| step | s (m) | speed (m/s) | car ahead: gap (m), speed (m/s) | policy a2 | expert a2 |")
+    print("| step | s (m) | speed (m/s) | leader: gap (m), speed (m/s) | policy a2 | expert a2 |")
     print("|---|---|---|---|---|---|")
     step, done, row = 0, False, None
     while not done:
         label = expert.act([env], [obs])[0]
         action = actor.act([env], [obs])[0]
         scene = env.unwrapped.scene()
-        ahead = leader(scene)
+        gap, v_lead = scene.leader()
         row = (f"| {step} | {scene.ego.s:.1f} | {scene.ego.speed:.2f} | "
-               f"{'-' if ahead is None else f'{ahead[0]:.1f}, {ahead[1]:.2f}'} | {action[1]:+.2f} | {label[1]:+.2f} |")
+               f"{'-' if np.isinf(gap) else f'{gap:.1f}, {v_lead:.2f}'} | {action[1]:+.2f} | {label[1]:+.2f} |")
         if scene.ego.s >= args.from_s and step % args.every == 0:
             print(row)
             row = None

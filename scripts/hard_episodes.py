@@ -3,7 +3,7 @@
     .venv/bin/python scripts/hard_episodes.py --min-share 0.75 docs/results/smooth_r[12]x_*_s[012]_last_te0.01.json
 
 Every argument is a ``kdp-benchmark --out`` folder or its ``results.json`` (the copies in
-docs/results), all on the same episode seeds. An episode is listed when at least ``--min-share`` of
+docs/results), all on the same episodes (refused otherwise). An episode is listed when at least ``--min-share`` of
 the benchmarks fail it. A learned policy's failures that repeat across training seeds, data and
 models are a property of the episode's traffic, not noise of one run: they bound what another seed
 of the same recipe can gain.
@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from collections import defaultdict
 
-from kdp_lerobot.evaluation.metrics import read_results
+from kdp_lerobot.evaluation.metrics import paired_successes, read_results
 
 
 def main() -> None:
@@ -28,13 +28,19 @@ def main() -> None:
             runs.append(read_results(place))
         except FileNotFoundError as err:
             raise SystemExit(f"hard_episodes: {err}") from None
-    failed = defaultdict(int)
+    first = runs[0]["episodes"]
     seeds = defaultdict(set)
-    for run in runs:
-        for ep in run["episodes"]:
-            seeds[ep["scenario"]].add(ep["seed"])
-            if not ep["success"]:
-                failed[(ep["scenario"], ep["seed"])] += 1
+    for ep in first:
+        seeds[ep["scenario"]].add(ep["seed"])
+    failed = defaultdict(int)
+    for place, run in zip(args.results, runs):
+        try:
+            pairs = paired_successes(first, run["episodes"])
+        except ValueError as err:
+            raise SystemExit(f"hard_episodes: {place} and {args.results[0]} hold different episodes: {err}") from None
+        for key, (_, success) in pairs.items():
+            if not success:
+                failed[key] += 1
     n = len(runs)
     print(f"{n} benchmarks; episodes failed by at least {args.min_share:g} of them\n")
     print("| scenario | episodes | failed by any | listed | listed episodes (seed: benchmarks failing it) |")
