@@ -313,3 +313,89 @@ def test_resume_and_init_from_refuse_what_does_not_fit(tmp_path, capsys, one_thr
     err = error(*base, "--output-dir", str(tmp_path / "c"), "--init-from", str(ckpt))  # preset small, not TINY
     assert "architecture differs" in err and "--policy overrides" in err
     assert not (tmp_path / "c").exists(), "a refused init writes nothing"
+
+
+# -- brake weighting, history noise ----------------------------------------------------------------
+def test_brake_weighting_draws_hard_brakes_more_often_within_each_task():
+    from kdp_lerobot.training.inmemory import brake_weights
+
+    _, cols = load_columns(REPO, SAMPLE)
+    accel = cols["action"][:, 1]
+    weights = brake_weights(cols["action"], 10.0, -0.5)
+    hard = accel < -0.5
+    assert hard.any() and (~hard).any()
+    assert torch.equal(weights == 10.0, hard) and bool((weights[~hard] == 1.0).all())
+
+    def hard_share(weight):
+        sampler = WindowSampler(cols, cols["episode_index"].numpy(), [-1, 0], list(range(8)))
+        sampler.stratify_by(cols["task_index"])
+        if weight is not None:
+            sampler.weight_frames(weight)
+        gen = torch.Generator().manual_seed(0)
+        idx = torch.cat([sampler.batch(60, gen)["index"] for _ in range(50)])
+        counts = torch.bincount(cols["task_index"][idx], minlength=3)
+        assert counts.tolist() == [1000, 1000, 1000]  # the tasks keep their equal shares
+        return hard[idx].float().mean().item()
+
+    base, weighted = hard_share(None), hard_share(weights)
+    n_hard = hard[WindowSampler(cols, cols["episode_index"].numpy(), [0], [0]).candidates].float().mean().item()
+    assert abs(base - n_hard) < 0.05
+    assert weighted > 2 * base, (base, weighted)
+    # a uniform weight draws the same frames' distribution; the unweighted draw is untouched
+    a = WindowSampler(cols, cols["episode_index"].numpy(), [0], [0])
+    b = WindowSampler(cols, cols["episode_index"].numpy(), [0], [0])
+    ga, gb = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    assert torch.equal(a.batch(16, ga)["index"], a.candidates[torch.randint(len(a.candidates), (16,), generator=gb)])
+    with pytest.raises(ValueError, match="frame weights"):
+        b.weight_frames(torch.zeros(len(cols["action"])))
+    with pytest.raises(ValueError, match="brake-weight"):
+        brake_weights(cols["action"], 0.0, -0.5)
+    with pytest.raises(ValueError, match="brake-threshold"):
+        brake_weights(cols["action"], 2.0, -1.5)
+
+
+def test_history_noise_touches_only_the_past_actions_in_the_state():
+    from kdp_lerobot import spec
+    from kdp_lerobot.training.inmemory import history_columns
+
+    hist = history_columns()
+    assert [spec.STATE_NAMES[i] for i in hist] == [f"action_t-{k}.{a}" for k in range(1, spec.ACTION_HISTORY + 1)
+                                                   for a in spec.ACTION_NAMES]
+    _, cols = load_columns(REPO, SAMPLE)
+    recorded = cols["observation.state"].clone()
+    plain = WindowSampler(cols, cols["episode_index"].numpy(), [-1, 0], list(range(8)))
+    noisy = WindowSampler(cols, cols["episode_index"].numpy(), [-1, 0], list(range(8)))
+    noisy.add_history_noise(0.3, hist)
+    a = plain.batch(256, torch.Generator().manual_seed(1))
+    b = noisy.batch(256, torch.Generator().manual_seed(1))
+    assert torch.equal(a["index"], b["index"]) and torch.equal(a["action"], b["action"])
+    other = [i for i in range(spec.STATE_DIM) if i not in hist]
+    assert torch.equal(a["observation.state"][..., other], b["observation.state"][..., other])
+    diff = b["observation.state"][..., hist] - a["observation.state"][..., hist]
+    assert 0.25 < diff.std().item() < 0.35  # std 0.3 (3072 draws), a little less where the clip bites
+    assert b["observation.state"][..., hist].abs().max() <= 1.0
+    assert torch.equal(cols["observation.state"], recorded), "the dataset columns stay as recorded"
+    with pytest.raises(ValueError, match="history noise"):
+        noisy.add_history_noise(-0.1, hist)
+
+
+def test_brake_and_history_flags_train_are_recorded_and_resumed(tmp_path, capsys, one_thread):
+    import json
+
+    run = tmp_path / "run"
+    flags = ["--brake-weight", "4", "--brake-threshold", "-0.4", "--history-noise", "0.2"]
+    assert _tiny(run, *flags, "--save-freq", "1", steps=2) == 0
+    record = json.loads((run / "checkpoints" / "last" / "pretrained_model" / "kdp_train.json").read_text())
+    assert (record["brake_weight"], record["brake_threshold"], record["history_noise"]) == (4.0, -0.4, 0.2)
+    assert 0 < record["brake_frames"] < record["frames"]
+    # resume takes the saved values when left out and refuses other ones
+    assert main(["--resume", "--output-dir", str(run), "--steps", "3", "--no-progress"]) == 2  # steps differ
+    assert "steps differs" in capsys.readouterr().err
+    assert main(["--resume", "--output-dir", str(run), "--brake-weight", "2", "--no-progress"]) == 2
+    assert "brake_weight differs" in capsys.readouterr().err
+    assert main(["--dataset-root", str(SAMPLE), "--output-dir", str(tmp_path / "bad"), "--brake-weight", "-1",
+                 "--no-progress"]) == 2
+    assert "--brake-weight must be" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    assert main(["--dataset-root", str(SAMPLE), "--output-dir", str(tmp_path / "bad"), "--history-noise", "-1",
+                 "--no-progress"]) == 2
+    assert "--history-noise must be" in capsys.readouterr().err and not (tmp_path / "bad").exists()

@@ -30,9 +30,16 @@ Options beyond ``lerobot-train``'s data path:
   ``pretrained_model`` then holds the EMA weights; the raw weights go to ``training_state/``.
 - ``--resume --output-dir DIR``: continue from ``DIR/checkpoints/last``. Arguments left out are
   taken from the saved ``kdp_train.json``; those given must equal it (dataset, policy type,
-  overrides, steps, batch size, seed, stratify, EMA decay, init). The run is then the same as
+  overrides, steps, batch size, seed, stratify, EMA decay, init, brake weighting, history noise). The run is then the same as
   an uninterrupted one (same batches, same noise, same weights). ``train_log.jsonl`` is appended
   to, after dropping entries past the checkpoint's step.
+- ``--brake-weight W`` (1 = off, the default): frames whose recorded action brakes harder than
+  ``--brake-threshold`` (a2 < -0.5 by default) are drawn W times as often as the others, within
+  each task under ``--stratify``. The rare hard brakes at yield points are what the policies miss
+  (docs/results.md, "The failures that repeat"); this gives them more of the gradient.
+- ``--history-noise STD`` (0 = off): N(0, STD^2) noise on the past actions in ``observation.state``
+  of every drawn sample (clipped to [-1, 1]), so the policy cannot predict its next action by
+  copying the last ones (the copycat problem of imitation with an action history).
 - ``--init-from PATH``: start from a ``pretrained_model``'s weights (same policy type and
   architecture) instead of a random init, e.g. to fine-tune the previous DAgger round's policy;
   normalization statistics still come from the new dataset.
@@ -63,7 +70,10 @@ from kdp_lerobot import spec
 
 #: The kdp_train.json fields that define a run: ``--resume`` refuses to continue with other values.
 RUN_FIELDS = ("dataset_root", "repo_id", "policy_type", "overrides", "steps", "batch_size", "seed", "stratify",
-              "ema_decay", "init_from")
+              "ema_decay", "init_from", "brake_weight", "brake_threshold", "history_noise")
+#: Values of RUN_FIELDS for a kdp_train.json written before the field existed.
+LEGACY_RUN_VALUES = {"ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
+                     "history_noise": 0.0}
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -116,15 +126,39 @@ class WindowSampler:
         cat = category[self.candidates]
         self.strata = [self.candidates[cat == k] for k in torch.unique(cat).tolist()]
 
+    def weight_frames(self, weight: torch.Tensor) -> None:
+        """Draw frames in proportion to ``weight`` (one value > 0 per dataset frame) instead of
+        uniformly; with ``stratify_by`` the categories keep their equal shares and the weights act
+        within each. Without a call the draws are the uniform ones, number for number."""
+        weight = torch.as_tensor(weight, dtype=torch.float64)
+        if weight.shape != (len(self.first),) or not bool((weight > 0).all()) or not bool(weight.isfinite().all()):
+            raise ValueError(f"frame weights must be {len(self.first)} finite values > 0, got shape "
+                             f"{tuple(weight.shape)}")
+        self.frame_weight = weight
+
+    def add_history_noise(self, std: float, columns: list[int], low: float = -1.0, high: float = 1.0) -> None:
+        """Add N(0, std^2) noise to the ``columns`` of every drawn ``observation.state`` (the past
+        actions in the ego state), clipped to [low, high], a fresh draw per sample and observation
+        step; the actions to predict stay as recorded."""
+        if std < 0 or not math.isfinite(std):
+            raise ValueError(f"history noise must be a finite std >= 0, got {std}")
+        self.history_noise = (float(std), torch.tensor(columns, dtype=torch.long), low, high)
+
+    def _pick(self, pool: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
+        weight = getattr(self, "frame_weight", None)
+        if weight is None:
+            return pool[torch.randint(len(pool), (n,), generator=generator)]
+        return pool[torch.multinomial(weight[pool], n, replacement=True, generator=generator)]
+
     def _draw(self, size: int, generator: torch.Generator) -> torch.Tensor:
         strata = getattr(self, "strata", None)
         if not strata:
-            return self.candidates[torch.randint(len(self.candidates), (size,), generator=generator)]
+            return self._pick(self.candidates, size, generator)
         k = len(strata)
         counts = [size // k] * k
         for j in torch.randperm(k, generator=generator)[: size % k].tolist():
             counts[j] += 1
-        return torch.cat([s[torch.randint(len(s), (n,), generator=generator)] for s, n in zip(strata, counts)])
+        return torch.cat([self._pick(s, n, generator) for s, n in zip(strata, counts)])
 
     def batch(self, size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
         idx = self._draw(size, generator)
@@ -136,6 +170,13 @@ class WindowSampler:
             out = {k: self.columns[k][obs_idx] for k in self.obs_keys}
             for k in self.obs_keys:
                 out[f"{k}_is_pad"] = obs_pad
+        noise = getattr(self, "history_noise", None)
+        if noise is not None and noise[0] > 0:
+            std, cols, low, high = noise
+            state = out["observation.state"]  # a fresh tensor from indexing: the dataset stays as recorded
+            picked = state[..., cols]
+            jitter = torch.randn(picked.shape, generator=generator, dtype=picked.dtype) * std
+            state[..., cols] = (picked + jitter).clamp(low, high)
         out["action"] = self.columns["action"][act_idx]
         out["action_is_pad"] = act_pad
         for k in ("task_index", "episode_index", "index"):
@@ -167,6 +208,22 @@ def load_columns(repo_id: str, root: str | Path):
     for key in ("task_index", "episode_index", "index"):
         columns[key] = torch.from_numpy(table.column(key).to_numpy().reshape(-1).astype(np.int64))
     return ds, columns
+
+
+def brake_weights(action: torch.Tensor, weight: float, threshold: float) -> torch.Tensor:
+    """Per-frame sampling weights: ``weight`` for frames whose recorded action brakes harder than
+    ``threshold`` (a2 < threshold, a2 in [-1, 1]; the expert's label in DAgger data), 1 elsewhere."""
+    if not weight > 0 or not math.isfinite(weight):
+        raise ValueError(f"--brake-weight must be a finite number > 0 (1 = off), got {weight}")
+    if not -1.0 < threshold < 1.0:
+        raise ValueError(f"--brake-threshold must lie in (-1, 1) (a2 in [-1, 1]), got {threshold}")
+    accel = action[:, spec.ACTION_NAMES.index("accel")]
+    return torch.where(accel < threshold, torch.tensor(float(weight)), torch.tensor(1.0)).to(torch.float64)
+
+
+def history_columns() -> list[int]:
+    """The indices of the past actions (``action_t-k.*``) in ``observation.state``."""
+    return [i for i, name in enumerate(spec.STATE_NAMES) if name.startswith("action_t-")]
 
 
 class WeightEMA:
@@ -323,7 +380,7 @@ def _normalized(value):
 
 def _check_same_run(saved: dict, wanted: dict) -> None:
     for field in RUN_FIELDS:
-        have, want = saved.get(field, {"ema_decay": 0.0, "init_from": None}.get(field)), wanted[field]
+        have, want = saved.get(field, LEGACY_RUN_VALUES.get(field)), wanted[field]
         if field == "dataset_root" and have is not None and Path(have).resolve() == Path(want).resolve():
             continue
         if _normalized(have) != _normalized(want):
@@ -360,7 +417,8 @@ def load_init_weights(policy, path: str | Path, policy_type: str) -> None:
 def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, steps: int, batch_size: int,
           output_dir: str, seed: int = 0, save_freq: int | None = None, log_freq: int = 100,
           progress: bool = True, stratify: bool = False, ema_decay: float = 0.0, init_from: str | None = None,
-          resume: bool = False) -> Path:
+          resume: bool = False, brake_weight: float = 1.0, brake_threshold: float = -0.5,
+          history_noise: float = 0.0) -> Path:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from tqdm import tqdm
@@ -372,11 +430,16 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
         raise ValueError(f"steps and batch size must be >= 1, got {steps} and {batch_size}")
     if not 0.0 <= ema_decay < 1.0:
         raise ValueError(f"--ema-decay must be in [0, 1) (0 turns it off), got {ema_decay}")
+    if brake_weight != 1.0:
+        brake_weights(torch.zeros(1, len(spec.ACTION_NAMES)), brake_weight, brake_threshold)  # refuse before loading
+    if history_noise < 0 or not math.isfinite(history_noise):
+        raise ValueError(f"--history-noise must be a finite std >= 0 (0 = off), got {history_noise}")
     if init_from is not None:
         init_from = str(Path(init_from).resolve())
     record = {"dataset_root": str(dataset_root), "repo_id": repo_id, "policy_type": policy_type,
               "overrides": overrides, "steps": steps, "batch_size": batch_size, "seed": seed, "stratify": stratify,
-              "ema_decay": float(ema_decay), "init_from": init_from}
+              "ema_decay": float(ema_decay), "init_from": init_from, "brake_weight": float(brake_weight),
+              "brake_threshold": float(brake_threshold), "history_noise": float(history_noise)}
     if resume:
         saved, resume_dir = saved_record(out)
         _check_same_run(saved, record)
@@ -419,6 +482,12 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
         if batch_size < len(sampler.strata):
             raise ValueError(f"--stratify needs a batch of at least one frame per task ({len(sampler.strata)}), "
                              f"got {batch_size}")
+    if brake_weight != 1.0:
+        weights = brake_weights(columns["action"], brake_weight, brake_threshold)
+        sampler.weight_frames(weights)
+        record["brake_frames"] = int((weights != 1.0).sum())
+    if history_noise > 0:
+        sampler.add_history_noise(history_noise, history_columns())
     opt_cfg = cfg.get_optimizer_preset()
     optimizer = opt_cfg.build(policy.get_optim_params())
     sched_cfg = cfg.get_scheduler_preset()
@@ -500,7 +569,8 @@ def _load_training_state(folder: Path, policy, optimizer, scheduler, gen, ema) -
 
 #: Defaults of the arguments that define a run; with --resume, those left out come from kdp_train.json.
 RUN_DEFAULTS = {"policy_type": "kdp", "policy": [], "steps": 10000, "batch_size": 64, "seed": 0, "stratify": False,
-                "ema_decay": 0.0, "init_from": None}
+                "ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
+                "history_noise": 0.0}
 
 
 def _interrupt(signum, frame):
@@ -533,6 +603,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--init-from", default=keep, metavar="PRETRAINED_MODEL",
                    help="start from this checkpoint's weights (same policy type and architecture) instead of a "
                         "random init; normalization stats still come from --dataset-root")
+    p.add_argument("--brake-weight", type=float, default=keep, metavar="W",
+                   help="draw the frames whose recorded action brakes harder than --brake-threshold W times as "
+                        "often as the others (within each task with --stratify); default: 1 (off)")
+    p.add_argument("--brake-threshold", type=float, default=keep, metavar="A2",
+                   help="with --brake-weight: a frame brakes hard when its a2 is below this; default: -0.5")
+    p.add_argument("--history-noise", type=float, default=keep, metavar="STD",
+                   help="add N(0, STD^2) noise to the past actions in observation.state of every drawn sample "
+                        "(clipped to [-1, 1]; the actions to predict stay as recorded); default: 0 (off)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --output-dir from checkpoints/last; other run arguments, if given, "
                         "must equal the saved kdp_train.json")
@@ -560,7 +638,8 @@ def main(argv: list[str] | None = None) -> int:
             ckpt = train(run["dataset_root"], run["repo_id"], run["policy_type"], overrides, run["steps"],
                          run["batch_size"], run["output_dir"], run["seed"], run["save_freq"], run["log_freq"],
                          not run["no_progress"], stratify=run["stratify"], ema_decay=run["ema_decay"],
-                         init_from=run["init_from"], resume=run["resume"])
+                         init_from=run["init_from"], resume=run["resume"], brake_weight=run["brake_weight"],
+                         brake_threshold=run["brake_threshold"], history_noise=run["history_noise"])
         finally:
             if in_main_thread:
                 signal.signal(signal.SIGTERM, previous)
