@@ -83,6 +83,8 @@ RULES: tuple[Rule, ...] = (
          f"NNNNNN / {STEP_DIVISOR}: the same checkpoint of the shrunk run (a name that is no multiple of "
          f"{STEP_DIVISOR} is an error)"),
     Rule(r"(--threads )(\d+)(?:,\d+)+", r"\g<1>\g<2>", "a thread sweep `--threads A,B`", "`--threads A`"),
+    Rule(r"(--temporal-ensemble-coeff )([^\s,]+)(?:,[^\s,]+)+", r"\g<1>\g<2>",
+         "a sweep `--temporal-ensemble-coeff A,B` (scripts/hard_episodes.py)", "`--temporal-ensemble-coeff A`"),
     Rule(r"(for seed in )(\d+)(?: \d+)+", r"\g<1>\g<2>", "a loop over training seeds `for seed in A B C`",
          "`for seed in A` (one seed)"),
     Rule(r"(for run in )([^\s;]+)(?: [^\s;]+)+", r"\g<1>\g<2>", "a loop over trained runs `for run in A B C`",
