@@ -69,6 +69,17 @@ def _become(conn: socket.socket):
     os.chdir(request["cwd"])
     os.environ.clear()
     os.environ.update(request["env"])
+    if "path" in request:  # ``python FILE ARGS``: the file runs as __main__, as the interpreter runs it
+        import runpy
+
+        path = request["path"]
+        sys.argv = request["argv"][1:]
+        sys.path[0] = os.path.dirname(os.path.realpath(path))  # the interpreter's sys.path[0] for a script
+
+        def run_file() -> None:  # a script that ends without sys.exit() exits 0
+            runpy.run_path(path, run_name="__main__")
+
+        return run_file
     sys.argv = request["argv"]
     sys.path[0] = os.path.dirname(sys.executable)  # where the installed wrapper would put it
     (ep,) = entry_points(group="console_scripts", name=request["script"])
@@ -146,9 +157,12 @@ def receive_int():
     return struct.unpack("!i", data)[0]
 
 
-conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+{preamble}conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
 conn.connect({socket_path!r})
-request = json.dumps({{"script": {script!r}, "argv": sys.argv, "cwd": os.getcwd(), "env": dict(os.environ)}}).encode()
+request = {{"script": {script!r}, "argv": sys.argv, "cwd": os.getcwd(), "env": dict(os.environ)}}
+if request["script"] is None:
+    request["path"] = sys.argv[1]
+request = json.dumps(request).encode()
 socket.send_fds(conn, [struct.pack("!I", len(request))], [0, 1, 2])
 conn.sendall(request)
 run = receive_int()
@@ -172,9 +186,27 @@ sys.exit(code)
 '''
 
 
+#: The start of a ``python`` shim: anything but ``python FILE.py ARGS`` (``-m``, ``-c``, options,
+#: no arguments) is handed to the real interpreter unchanged.
+PYTHON_PREAMBLE = '''if len(sys.argv) < 2 or not sys.argv[1].endswith(".py") or sys.argv[1].startswith("-"):
+    os.execv({real!r}, [{real!r}] + sys.argv[1:])
+'''
+
+
 def write_shim(path: Path, script: str, socket_path: str) -> None:
     """An executable at ``path`` that runs console script ``script`` in the fork server."""
-    path.write_text(SHIM.format(python=os.path.normpath(sys.executable), socket_path=socket_path, script=script))
+    path.write_text(SHIM.format(python=os.path.normpath(sys.executable), socket_path=socket_path, script=script,
+                                preamble=""))
+    path.chmod(0o755)
+
+
+def write_python_shim(path: Path, real_python: Path, socket_path: str) -> None:
+    """An executable at ``path`` that runs ``python FILE.py ARGS`` in the fork server (the file as
+    ``__main__``, with the interpreter's ``sys.argv`` and ``sys.path[0]``) and execs
+    ``real_python`` for any other command line."""
+    preamble = PYTHON_PREAMBLE.format(real=str(real_python))
+    path.write_text(SHIM.format(python=os.path.normpath(sys.executable), socket_path=socket_path, script=None,
+                                preamble=preamble))
     path.chmod(0o755)
 
 

@@ -37,6 +37,23 @@ def test_results_do_not_depend_on_batching():
     assert many["summary"]["InRamp"]["batch_envs"] == 2
 
 
+def test_a_wave_holds_no_more_envs_than_episodes(monkeypatch):
+    """--batch-envs larger than --episodes builds only the envs that drive (each costs a road
+    build and a reset), with the same episodes as a wave of one."""
+    import gymnasium as gym
+
+    class Batched(bm.ExpertActor):
+        batched = True
+
+    made = []
+    real_make = gym.make
+    monkeypatch.setattr(gym, "make", lambda *a, **k: made.append(a[0]) or real_make(*a, **k))
+    wide = bm.benchmark(Batched(), ["InRamp", "Intersection"], 2, batch_envs=10, progress=False, max_episode_steps=20)
+    assert len(made) == 4 and wide["summary"]["InRamp"]["batch_envs"] == 2
+    one = bm.benchmark(bm.ExpertActor(), ["InRamp", "Intersection"], 2, progress=False, max_episode_steps=20)
+    assert one["episodes"] == wide["episodes"]
+
+
 def test_completion_steps_count_successes_only():
     from kdp_lerobot.evaluation.metrics import EpisodeResult
 

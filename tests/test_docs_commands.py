@@ -57,7 +57,7 @@ def fork_server() -> str | None:
 
 def _venv_view(target: Path, socket_path: str | None) -> None:
     """``.venv`` of a workspace: the test venv itself, or (with a fork server) a folder of links
-    to it whose ``bin/`` runs the :data:`FORKED_SCRIPTS` through the server."""
+    to it whose ``bin/`` runs the :data:`FORKED_SCRIPTS` and ``python FILE.py`` through the server."""
     if socket_path is None:
         target.symlink_to(VENV)
         return
@@ -69,6 +69,8 @@ def _venv_view(target: Path, socket_path: str | None) -> None:
     for entry in (VENV / "bin").iterdir():
         if entry.name.startswith(FORKED_SCRIPTS):
             forkserver.write_shim(target / "bin" / entry.name, entry.name, socket_path)
+        elif entry.name == "python":  # ``.venv/bin/python scripts/...``: the same import saving
+            forkserver.write_python_shim(target / "bin" / "python", entry, socket_path)
         else:
             (target / "bin" / entry.name).symlink_to(entry)
 
@@ -204,6 +206,38 @@ def test_fork_server_runs_a_script_as_its_installed_wrapper_does(fork_server, tm
     # when they are registered).
     bad = _run(".venv/bin/kdp-benchmark --policy expert --episodes 1", tmp_path, {**env, MAX_STEPS_VAR: "zero"})
     assert bad.returncode != 0 and f"{MAX_STEPS_VAR} must be a positive integer" in bad.stdout
+
+
+def test_fork_server_runs_a_python_file_as_the_interpreter_does(fork_server, tmp_path):
+    """``.venv/bin/python FILE.py ARGS`` through the workspace's python shim gives what the real
+    interpreter gives (argv, sys.path[0], __name__, exit code, messages); other command lines go
+    to the real interpreter unchanged."""
+    if fork_server is None:
+        pytest.skip("KDP_TEST_NO_FORKSERVER=1: the documented commands run as plain processes")
+    _venv_view(tmp_path / ".venv", fork_server)
+    (tmp_path / "scripts").mkdir()
+    (tmp_path / "scripts" / "helper.py").write_text("WORD = 'from the script folder'\n")
+    (tmp_path / "scripts" / "probe.py").write_text(
+        "import os, sys\nimport helper\n"
+        "print(__name__, sys.argv, os.path.basename(sys.path[0]), helper.WORD, os.environ.get('PROBE'))\n"
+        "sys.exit(int(sys.argv[1]))\n")
+    (tmp_path / "scripts" / "plain.py").write_text("print('no sys.exit')\n")
+    env = {**cli_environment(), "PROBE": "seen"}
+    for line in (".venv/bin/python scripts/probe.py 3 'two words'", ".venv/bin/python scripts/plain.py",
+                 ".venv/bin/python -c 'import sys; print(sys.argv)' x"):
+        shim = _run(line, tmp_path, env)
+        real = _run(line.replace(".venv", str(VENV)), tmp_path, env)
+        assert (shim.returncode, shim.stdout) == (real.returncode, real.stdout), line
+    assert shim.returncode == 0 and "['-c', 'x']" in shim.stdout
+    first = _run(".venv/bin/python scripts/probe.py 3 'two words'", tmp_path, env)
+    assert first.returncode == 3
+    assert "__main__ ['scripts/probe.py', '3', 'two words'] scripts from the script folder seen" in first.stdout
+    # A script's bad input: the same argparse message and exit code as a plain run.
+    (tmp_path / "docs").mkdir()
+    line = ".venv/bin/python " + str(REPO / "scripts" / "seed_summary.py") + " --paired --model a docs/x.json"
+    shim, real = _run(line, tmp_path, env), _run(line.replace(".venv", str(VENV)), tmp_path, env)
+    assert shim.returncode == real.returncode == 2 and shim.stdout == real.stdout
+    assert "--paired compares exactly two --model groups" in shim.stdout
 
 
 def test_every_doc_command_is_literal():

@@ -272,7 +272,8 @@ def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_
 
     if episodes < 1 or batch_envs < 1:
         raise ValueError(f"episodes and batch_envs must be >= 1, got {episodes} and {batch_envs}")
-    width = batch_envs if actor.batched else 1
+    # A wave never holds more envs than there are episodes: each env costs a road build and a reset.
+    width = min(batch_envs, episodes) if actor.batched else 1
     results: list[EpisodeResult] = []
     latencies: dict[str, list[float]] = {}
     kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
