@@ -69,10 +69,10 @@ def _become(conn: socket.socket):
     os.chdir(request["cwd"])
     os.environ.clear()
     os.environ.update(request["env"])
-    if "path" in request:  # ``python FILE ARGS``: the file runs as __main__, as the interpreter runs it
+    if request["script"] is None:  # ``python FILE ARGS``: the file runs as __main__, as the interpreter runs it
         import runpy
 
-        path = request["path"]
+        path = request["argv"][1]
         sys.argv = request["argv"][1:]
         sys.path[0] = os.path.dirname(os.path.realpath(path))  # the interpreter's sys.path[0] for a script
 
@@ -159,10 +159,7 @@ def receive_int():
 
 {preamble}conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
 conn.connect({socket_path!r})
-request = {{"script": {script!r}, "argv": sys.argv, "cwd": os.getcwd(), "env": dict(os.environ)}}
-if request["script"] is None:
-    request["path"] = sys.argv[1]
-request = json.dumps(request).encode()
+request = json.dumps({{"script": {script!r}, "argv": sys.argv, "cwd": os.getcwd(), "env": dict(os.environ)}}).encode()
 socket.send_fds(conn, [struct.pack("!I", len(request))], [0, 1, 2])
 conn.sendall(request)
 run = receive_int()
@@ -193,10 +190,11 @@ PYTHON_PREAMBLE = '''if len(sys.argv) < 2 or not sys.argv[1].endswith(".py") or 
 '''
 
 
-def write_shim(path: Path, script: str, socket_path: str) -> None:
-    """An executable at ``path`` that runs console script ``script`` in the fork server."""
+def write_shim(path: Path, script: str | None, socket_path: str, preamble: str = "") -> None:
+    """An executable at ``path`` that runs console script ``script`` in the fork server (None: the
+    Python file named by its first argument, see :func:`write_python_shim`)."""
     path.write_text(SHIM.format(python=os.path.normpath(sys.executable), socket_path=socket_path, script=script,
-                                preamble=""))
+                                preamble=preamble))
     path.chmod(0o755)
 
 
@@ -204,10 +202,7 @@ def write_python_shim(path: Path, real_python: Path, socket_path: str) -> None:
     """An executable at ``path`` that runs ``python FILE.py ARGS`` in the fork server (the file as
     ``__main__``, with the interpreter's ``sys.argv`` and ``sys.path[0]``) and execs
     ``real_python`` for any other command line."""
-    preamble = PYTHON_PREAMBLE.format(real=str(real_python))
-    path.write_text(SHIM.format(python=os.path.normpath(sys.executable), socket_path=socket_path, script=None,
-                                preamble=preamble))
-    path.chmod(0o755)
+    write_shim(path, None, socket_path, PYTHON_PREAMBLE.format(real=str(real_python)))
 
 
 def run_as_script(entry) -> None:

@@ -223,13 +223,15 @@ def test_fork_server_runs_a_python_file_as_the_interpreter_does(fork_server, tmp
         "sys.exit(int(sys.argv[1]))\n")
     (tmp_path / "scripts" / "plain.py").write_text("print('no sys.exit')\n")
     env = {**cli_environment(), "PROBE": "seen"}
+    runs = []
     for line in (".venv/bin/python scripts/probe.py 3 'two words'", ".venv/bin/python scripts/plain.py",
                  ".venv/bin/python -c 'import sys; print(sys.argv)' x"):
         shim = _run(line, tmp_path, env)
         real = _run(line.replace(".venv", str(VENV)), tmp_path, env)
         assert (shim.returncode, shim.stdout) == (real.returncode, real.stdout), line
-    assert shim.returncode == 0 and "['-c', 'x']" in shim.stdout
-    first = _run(".venv/bin/python scripts/probe.py 3 'two words'", tmp_path, env)
+        runs.append(shim)
+    first, _, last = runs
+    assert last.returncode == 0 and "['-c', 'x']" in last.stdout
     assert first.returncode == 3
     assert "__main__ ['scripts/probe.py', '3', 'two words'] scripts from the script folder seen" in first.stdout
     # A script's bad input: the same argparse message and exit code as a plain run.
