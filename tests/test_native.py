@@ -74,6 +74,7 @@ VARIANTS = [
     {"router_input": "token+scene", "n_experts": 4, "top_k": 1},
     {"lidar_encoder": "ring"},  # the encoder runs in torch once per decision; the kernel reads its tokens
     {"lidar_encoder": "ring", "use_moe": False, "ring_channels": (4, 8)},
+    {"lidar_encoder": "ring", "lidar_motion": True},  # the motion channel, also in torch
     {"shared_expert_hidden_dim": 128, "expert_hidden_dim": 64},  # a shared expert wider than the routed ones
     {"shared_expert_hidden_dim": 24, "router_input": "token"},  # ... and narrower
     {"shared_expert_hidden_dim": 40, "router_input": "token+scene", "n_experts": 4, "top_k": 1},

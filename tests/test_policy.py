@@ -196,6 +196,9 @@ def test_config_saved_before_a_field_loads_as_it_was(tmp_path, missing):
         ({"obs_stride": 0}, r"obs_stride must be an integer >= 1. Got 0"),
         ({"lidar_encoder": "cnn"}, r"lidar_encoder must be one of \['linear', 'ring'\]"),
         ({"lidar_encoder": "ring", "ring_channels": (16,)}, r"ring_channels must be two positive integers"),
+        ({"lidar_encoder": "linear", "lidar_motion": True}, r"lidar_motion=True needs lidar_encoder='ring'"),
+        ({"lidar_motion": True, "n_obs_steps": 1}, r"lidar_motion=True needs n_obs_steps >= 2"),
+        ({"lidar_motion": 1}, r"lidar_motion must be True or False. Got 1"),
         ({"obs_stride": 2.5}, r"obs_stride must be an integer >= 1. Got 2.5"),
         ({"noise_scheduler_type": "EULER"}, r"noise_scheduler_type must be one of \['DDPM', 'DDIM'\]"),
         ({"prediction_type": "v_prediction"}, r"prediction_type must be one of \['epsilon', 'sample'\]"),
@@ -315,6 +318,33 @@ def test_ring_encoder_follows_the_lidar_around_the_car():
     odd["input_features"]["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (242,))
     with pytest.raises(ValueError, match="ray count divisible by 4"):
         KDPConfig(device="cpu", lidar_encoder="ring", **odd).validate_features()
+
+
+def test_lidar_motion_lets_the_current_token_see_the_previous_scan():
+    """Without ``lidar_motion`` a step's memory token reads its own scan only; with it the current
+    token changes with the previous scan (the ray-wise difference), the oldest does not, and a
+    scene that stands still gives the same tokens as two copies of one scan (the edge padding of an
+    episode's first frame)."""
+    torch.manual_seed(0)
+    obs = torch.rand(2, 2, STATE_DIM + ENV_DIM)
+    moved = obs.clone()
+    moved[:, 0, -ENV_DIM:] += 0.1  # the previous scan only
+    for motion in (False, True):
+        net = KDPPolicy(make_config(lidar_encoder="ring", lidar_motion=motion)).model.denoiser.eval()
+        assert net.lidar_emb.convs[0].in_channels == (2 if motion else 1)
+        with torch.no_grad():
+            a, b = net.encode_obs(obs), net.encode_obs(moved)
+            still = obs.clone()
+            still[:, 0] = still[:, 1]
+            assert net.encode_obs(still).shape == (2, 2, net.config.n_emb)
+        assert not torch.equal(a[:, 0], b[:, 0])
+        assert torch.equal(a[:, 1], b[:, 1]) is (not motion)
+    with torch.no_grad():
+        # With motion, a standing scene's current token equals that of the plain scan beside a zero change.
+        tok = net.encode_obs(still)
+        rays = still[:, 1, -ENV_DIM:]
+        direct = net.lidar_emb(torch.stack([rays, torch.zeros_like(rays)], dim=-2)) + net.obs_emb(still[:, 1, :-ENV_DIM])
+        torch.testing.assert_close(tok[:, 1], net.cond_encoder(direct + net.cond_pos_emb[:, 2]))
 
 
 @pytest.mark.parametrize("lidar_encoder", ["linear", "ring"])

@@ -134,6 +134,12 @@ class KDPConfig(PreTrainedConfig):
     lidar_encoder: str | None = None
     #: Channels of the two circular convolutions of ``lidar_encoder="ring"`` (each halves the rays).
     ring_channels: tuple[int, int] = (16, 32)
+    #: With ``lidar_encoder="ring"``: the convolutions read a second channel beside each scan, every
+    #: ray's change since the previous observation step (x10; zero at the oldest step). Gap acceptance
+    #: needs the speeds of crossing cars, and a car moving 1 m in 0.1 s changes a normalized range
+    #: by about 0.04, which the per-scan encoding can compress away before the tokens meet. Needs
+    #: ``n_obs_steps >= 2``. Off by default.
+    lidar_motion: bool = False
 
     #: Per feature type normalization. STATE and ENV (the LiDAR) are both min-max scaled to [-1, 1]
     #: (LeRobot's diffusion config leaves ENV unnormalized; here it is normalized on purpose, so the
@@ -340,6 +346,14 @@ class KDPConfig(PreTrainedConfig):
         self.ring_channels = tuple(self.ring_channels)
         if len(self.ring_channels) != 2 or any(not isinstance(c, int) or c < 1 for c in self.ring_channels):
             raise ValueError(f"ring_channels must be two positive integers. Got {self.ring_channels!r}.")
+        if not isinstance(self.lidar_motion, bool):
+            raise ValueError(f"lidar_motion must be True or False. Got {self.lidar_motion!r}.")
+        if self.lidar_motion and self.lidar_encoder == "linear":
+            raise ValueError("lidar_motion=True needs lidar_encoder='ring' (the motion is a second channel of "
+                             "its convolutions).")
+        if self.lidar_motion and self.n_obs_steps < 2:
+            raise ValueError(f"lidar_motion=True needs n_obs_steps >= 2 (a change between two scans). "
+                             f"Got {self.n_obs_steps}.")
         if self.router_input is None:
             self.router_input = "scene" if self.use_moe else "token"
         if self.router_input not in ROUTER_INPUTS:
@@ -477,6 +491,9 @@ class KDPConfig(PreTrainedConfig):
             if outside:
                 raise ValueError(f"masked_state_indices {outside} are outside observation.state "
                                  f"({state.shape[0]} values).")
+        if self.lidar_motion and self.lidar_encoder != "ring":
+            raise ValueError(f"lidar_motion=True needs lidar_encoder='ring'; it resolved to {self.lidar_encoder!r} "
+                             f"for these features (a LiDAR whose ray count is divisible by 4).")
         if self.lidar_encoder == "ring":
             lidar = self.env_state_feature
             if lidar is None:

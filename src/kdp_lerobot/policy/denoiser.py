@@ -65,23 +65,29 @@ class CrossAttention(nn.Module):
         return self.out(rearrange(y, "b h n e -> b n (h e)"))
 
 
+#: ``lidar_motion``: the factor on a ray's change between two steps (a few hundredths of [-1, 1]).
+LIDAR_MOTION_SCALE = 10.0
+
+
 class RingEncoder(nn.Module):
     """A LiDAR ring [..., R] -> [..., d]: two circular, stride-2 1-D convolutions (Mish), then a
     linear map of the [C, R / 4] feature map. Circular padding because ray 0 and ray R - 1 are
     neighbours; the final linear map keeps where around the car a feature is."""
 
-    def __init__(self, rays: int, d: int, channels: tuple[int, int]):
+    def __init__(self, rays: int, d: int, channels: tuple[int, int], in_channels: int = 1):
         super().__init__()
         c1, c2 = channels
+        self.in_channels = in_channels
         self.convs = nn.Sequential(
-            nn.Conv1d(1, c1, 5, stride=2, padding=2, padding_mode="circular"), nn.Mish(),
+            nn.Conv1d(in_channels, c1, 5, stride=2, padding=2, padding_mode="circular"), nn.Mish(),
             nn.Conv1d(c1, c2, 5, stride=2, padding=2, padding_mode="circular"), nn.Mish(),
         )
         self.proj = nn.Linear(c2 * (rays // 4), d)
 
     def forward(self, rays: Tensor) -> Tensor:
-        lead = rays.shape[:-1]
-        features = self.convs(rays.reshape(-1, 1, rays.shape[-1]))
+        """rays [..., R], or [..., in_channels, R] for more than one channel."""
+        lead = rays.shape[:-1] if self.in_channels == 1 else rays.shape[:-2]
+        features = self.convs(rays.reshape(-1, self.in_channels, rays.shape[-1]))
         return self.proj(features.flatten(1)).reshape(*lead, -1)
 
 
@@ -131,7 +137,7 @@ class KDPDenoiser(nn.Module):
             # The LiDAR is the last feature of the observation vector (state, then env).
             self.n_rays = config.env_state_feature.shape[0]
             self.obs_emb = nn.Linear(obs_dim - self.n_rays, d) if obs_dim > self.n_rays else None
-            self.lidar_emb = RingEncoder(self.n_rays, d, config.ring_channels)
+            self.lidar_emb = RingEncoder(self.n_rays, d, config.ring_channels, 2 if config.lidar_motion else 1)
         else:
             self.n_rays = 0
             self.obs_emb = nn.Linear(obs_dim, d)
@@ -168,7 +174,12 @@ class KDPDenoiser(nn.Module):
     def encode_obs(self, obs: Tensor) -> Tensor:
         """obs [B, n_obs, obs_dim] (normalized, state then env) -> observation memory tokens [B, n_obs, d]."""
         if self.n_rays:
-            tok = self.lidar_emb(obs[..., -self.n_rays:])
+            lidar = obs[..., -self.n_rays:]
+            if self.config.lidar_motion:
+                # Each ray's change since the previous step, scaled towards the scan's range.
+                motion = torch.cat([torch.zeros_like(lidar[:, :1]), lidar[:, 1:] - lidar[:, :-1]], dim=1)
+                lidar = torch.stack([lidar, LIDAR_MOTION_SCALE * motion], dim=-2)
+            tok = self.lidar_emb(lidar)
             if self.obs_emb is not None:
                 tok = tok + self.obs_emb(obs[..., : -self.n_rays])
         else:
