@@ -37,13 +37,25 @@ def test_shipped_checkpoint_is_the_documented_model(shipped_vs_random):
     actor, _, _ = shipped_vs_random
     assert actor.name == "kdp" and actor.config.preset == "small" and actor.config.use_moe
     # docs/results.md, "The shipped checkpoint": scene routing with the weak MI term, the ring LiDAR
-    # encoder and a shared expert beside eight narrow ones, trained on twice the smooth DART data,
-    # driving with temporal ensembling.
+    # encoder and a shared expert beside eight narrow ones, trained on twice the smooth DART data
+    # with hard brakes drawn twice as often, driving with temporal ensembling.
     assert actor.config.router_input == "scene" and actor.config.lidar_encoder == "ring"
     assert actor.config.gamma_mi == 0.1 and actor.config.lambda_balance == 0.01
     assert (actor.config.expert_hidden_dim, actor.config.shared_expert_hidden_dim) == (128, 256)
     assert actor.config.temporal_ensemble_coeff == 0.01 and actor.policy._ensembler is not None
     assert actor.config.noise_scheduler_type == "DDIM" and actor.config.num_inference_steps == 10
+
+
+def test_shipped_checkpoint_records_the_documented_training(shipped_checkpoint):
+    """recipes/README.md, "Hard-brake weighting": kdp-train's record of the run matches the recipe."""
+    import json
+
+    run = json.loads((shipped_checkpoint / "kdp_train.json").read_text())
+    assert (run["dataset_root"], run["policy_type"], run["seed"]) == ("outputs/data_smooth_r1x", "kdp", 0)
+    assert (run["steps"], run["trained_steps"], run["batch_size"]) == (8000, 8000, 64)
+    assert run["stratify"] is True and run["ema_decay"] == 0.999 and run["init_from"] is None
+    assert (run["brake_weight"], run["brake_threshold"], run["history_noise"]) == (2.0, -0.5, 0.0)
+    assert run["episodes"] == 950 and run["brake_frames"] > 0
 
 
 def test_shipped_checkpoint_drives_far_better_than_random(shipped_vs_random):
