@@ -342,15 +342,12 @@ class KDPConfig(PreTrainedConfig):
             )
         if self.lidar_encoder is not None and self.lidar_encoder not in LIDAR_ENCODERS:
             raise ValueError(f"lidar_encoder must be one of {list(LIDAR_ENCODERS)} or None. Got {self.lidar_encoder!r}.")
+        if not isinstance(self.lidar_motion, bool):
+            raise ValueError(f"lidar_motion must be True or False. Got {self.lidar_motion!r}.")
         self._resolve_lidar_encoder()
         self.ring_channels = tuple(self.ring_channels)
         if len(self.ring_channels) != 2 or any(not isinstance(c, int) or c < 1 for c in self.ring_channels):
             raise ValueError(f"ring_channels must be two positive integers. Got {self.ring_channels!r}.")
-        if not isinstance(self.lidar_motion, bool):
-            raise ValueError(f"lidar_motion must be True or False. Got {self.lidar_motion!r}.")
-        if self.lidar_motion and self.lidar_encoder == "linear":
-            raise ValueError("lidar_motion=True needs lidar_encoder='ring' (the motion is a second channel of "
-                             "its convolutions).")
         if self.lidar_motion and self.n_obs_steps < 2:
             raise ValueError(f"lidar_motion=True needs n_obs_steps >= 2 (a change between two scans). "
                              f"Got {self.n_obs_steps}.")
@@ -474,11 +471,16 @@ class KDPConfig(PreTrainedConfig):
         return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
 
     def _resolve_lidar_encoder(self) -> None:
-        """``lidar_encoder=None``: "ring" for a LiDAR of 4k rays, else "linear" (once features are known)."""
+        """``lidar_encoder=None``: "ring" for a LiDAR of 4k rays, else "linear" (once features are known).
+        ``lidar_motion`` is refused as soon as the encoder is known not to be the ring."""
         if self.lidar_encoder is None and self.input_features:
             lidar = self.env_state_feature
             ring = lidar is not None and len(lidar.shape) == 1 and lidar.shape[0] % 4 == 0
             self.lidar_encoder = "ring" if ring else "linear"
+        if self.lidar_motion and self.lidar_encoder not in (None, "ring"):
+            raise ValueError(f"lidar_motion=True needs lidar_encoder='ring' (the motion is a second channel of its "
+                             f"convolutions); got {self.lidar_encoder!r}, set or resolved from the features ('ring' "
+                             f"needs a LiDAR whose ray count is divisible by 4).")
 
     def validate_features(self) -> None:
         validate_low_dim_features(self, "KDP")
@@ -491,9 +493,6 @@ class KDPConfig(PreTrainedConfig):
             if outside:
                 raise ValueError(f"masked_state_indices {outside} are outside observation.state "
                                  f"({state.shape[0]} values).")
-        if self.lidar_motion and self.lidar_encoder != "ring":
-            raise ValueError(f"lidar_motion=True needs lidar_encoder='ring'; it resolved to {self.lidar_encoder!r} "
-                             f"for these features (a LiDAR whose ray count is divisible by 4).")
         if self.lidar_encoder == "ring":
             lidar = self.env_state_feature
             if lidar is None:

@@ -77,7 +77,6 @@ class RingEncoder(nn.Module):
     def __init__(self, rays: int, d: int, channels: tuple[int, int], in_channels: int = 1):
         super().__init__()
         c1, c2 = channels
-        self.in_channels = in_channels
         self.convs = nn.Sequential(
             nn.Conv1d(in_channels, c1, 5, stride=2, padding=2, padding_mode="circular"), nn.Mish(),
             nn.Conv1d(c1, c2, 5, stride=2, padding=2, padding_mode="circular"), nn.Mish(),
@@ -86,8 +85,9 @@ class RingEncoder(nn.Module):
 
     def forward(self, rays: Tensor) -> Tensor:
         """rays [..., R], or [..., in_channels, R] for more than one channel."""
-        lead = rays.shape[:-1] if self.in_channels == 1 else rays.shape[:-2]
-        features = self.convs(rays.reshape(-1, self.in_channels, rays.shape[-1]))
+        in_channels = self.convs[0].in_channels
+        lead = rays.shape[:-1] if in_channels == 1 else rays.shape[:-2]
+        features = self.convs(rays.reshape(-1, in_channels, rays.shape[-1]))
         return self.proj(features.flatten(1)).reshape(*lead, -1)
 
 
@@ -177,7 +177,7 @@ class KDPDenoiser(nn.Module):
             lidar = obs[..., -self.n_rays:]
             if self.config.lidar_motion:
                 # Each ray's change since the previous step, scaled towards the scan's range.
-                motion = torch.cat([torch.zeros_like(lidar[:, :1]), lidar[:, 1:] - lidar[:, :-1]], dim=1)
+                motion = torch.diff(lidar, dim=1, prepend=lidar[:, :1])
                 lidar = torch.stack([lidar, LIDAR_MOTION_SCALE * motion], dim=-2)
             tok = self.lidar_emb(lidar)
             if self.obs_emb is not None:
