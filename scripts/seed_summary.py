@@ -7,7 +7,8 @@ training seeds (``results.json`` in each), or those ``results.json`` files thems
 docs/results). Per scenario it prints the mean over seeds with the
 sample standard deviation across seeds (the training-seed spread, which single-run comparisons
 hide), each seed's own rate, and the pooled rate over all the seeds' episodes with its Wilson 95 %
-interval (the evaluation noise of the pooled estimate; it does not include the seed spread).
+interval (the evaluation noise of the pooled estimate; it does not include the seed spread). The
+scenarios are those the benchmarks ran: In Ramp, Intersection, Roundabout, then ``Route``.
 
 With exactly two models it also prints, per scenario, the difference of their seed means, how many
 seed pairings the first model wins, and the exact two-sided permutation p-value of the difference
@@ -34,6 +35,12 @@ from kdp_lerobot.evaluation.metrics import paired_successes, read_results, wilso
 SCENARIO_ORDER = ("InRamp", "Intersection", "Roundabout")
 
 
+def _scenarios(models: list[tuple[str, list[dict]]]) -> list[str]:
+    """The scenarios any result holds: the trained three in their order, then the others (``Route``) by name."""
+    found = {s for _, results in models for r in results for s in r["summary"]}
+    return [s for s in SCENARIO_ORDER if s in found] + sorted(found - set(SCENARIO_ORDER))
+
+
 def _load(place: str) -> dict:
     """A ``kdp-benchmark --out`` folder, or its ``results.json`` (or a copy of it, as in docs/results)."""
     try:
@@ -47,8 +54,7 @@ def summarize(models: list[tuple[str, list[dict]]]) -> str:
     lines = ["| model | scenario | seeds | episodes per seed | success, mean +- sd over seeds | per seed | "
              "pooled success [95 % CI] | collision, mean +- sd | per seed |",
              "|---|---|---|---|---|---|---|---|---|"]
-    scenarios = [s for s in SCENARIO_ORDER if any(s in r["summary"] for _, rs in models for r in rs)]
-    for scenario in scenarios:
+    for scenario in _scenarios(models):
         for label, results in models:
             rows = [r["summary"][scenario] for r in results if scenario in r["summary"]]
             if not rows:
@@ -85,7 +91,7 @@ def compare(models: list[tuple[str, list[dict]]]) -> str:
     (label_a, res_a), (label_b, res_b) = models
     lines = [f"| scenario | success, {label_a} minus {label_b} (seed means) | pairings won by {label_a} | "
              "permutation p over seeds (two-sided) |", "|---|---|---|---|"]
-    for scenario in SCENARIO_ORDER:
+    for scenario in _scenarios(models):
         a = [r["summary"][scenario]["success_rate"] for r in res_a if scenario in r["summary"]]
         b = [r["summary"][scenario]["success_rate"] for r in res_b if scenario in r["summary"]]
         if not a or not b:
@@ -114,7 +120,7 @@ def compare_paired(models: list[tuple[str, list[dict]]]) -> str:
     lines = [f"| scenario | success, {label_a} minus {label_b}, per seed | mean | seeds won by {label_a} | "
              f"episodes solved by {label_a} only / {label_b} only | McNemar p (two-sided) |",
              "|---|---|---|---|---|---|"]
-    for scenario in SCENARIO_ORDER:
+    for scenario in _scenarios(models):
         pairs = [(a, b) for a, b in zip(res_a, res_b) if scenario in a["summary"] and scenario in b["summary"]]
         if not pairs:
             continue

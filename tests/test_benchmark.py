@@ -349,3 +349,20 @@ def test_seed_summary_paired_settings_of_the_same_checkpoints(tmp_path, capsys):
     with pytest.raises(SystemExit):
         mod.main(["--paired", "--model", "A", str(tmp_path / "0.json")])
     assert "exactly two" in capsys.readouterr().err
+
+
+def test_seed_summary_includes_route_results():
+    """Route benchmarks (kdp-benchmark --scenarios Route) are summarized and paired like the trained
+    scenarios, after them: McNemar over routes is the comparison the route section needs."""
+    mod = _script_module("seed_summary")
+
+    def result(scenario, wins, n=4):
+        return {"summary": {scenario: {"episodes": n, "success_rate": len(wins) / n, "collision_rate": 0.0}},
+                "episodes": [{"scenario": scenario, "seed": s, "success": s in wins} for s in range(n)]}
+
+    both = [{"summary": {**result("Route", {0})["summary"], **result("InRamp", {0, 1})["summary"]},
+             "episodes": result("Route", {0})["episodes"] + result("InRamp", {0, 1})["episodes"]}]
+    assert [row.split("|")[2].strip() for row in mod.summarize([("M", both)]).splitlines()[2:]] == ["InRamp", "Route"]
+    table = mod.compare_paired([("new", [result("Route", {0, 1, 2})]), ("old", [result("Route", {3})])]).splitlines()
+    assert [c.strip() for c in table[2].strip("|").split("|")] == [
+        "Route", "+0.50", "+0.500", "1 of 1", "3 / 1", f"{mod.mcnemar_p(3, 1):.3f}"]
