@@ -129,9 +129,10 @@ class ModuleBackend:
 
 # -------------------------------------------------------------------------------------------------
 class NativeDecision:
-    def __init__(self, kernel: native.Kernel, obs_tok: Tensor, time_tok: Tensor, timesteps: tuple[int, ...],
-                 routing_sums: Tensor | None, scene_logits: Tensor | None = None):
+    def __init__(self, kernel: native.Kernel, obs_tok: Tensor, time_tok: Tensor, time_memory: Tensor,
+                 timesteps: tuple[int, ...], routing_sums: Tensor | None, scene_logits: Tensor | None = None):
         self.kernel, self.obs_tok, self.time_tok, self.timesteps = kernel, obs_tok, time_tok, timesteps
+        self.time_memory = time_memory
         self.routing_sums, self.scene_logits = routing_sums, scene_logits
 
     def denoise(self, sample: Tensor, i: int) -> Tensor:
@@ -152,8 +153,8 @@ class NativeDecision:
         for i, draw in enumerate(coef.draws_noise):
             if draw:
                 draws[i] = randn(shape, generator)
-        return self.kernel.sample(self.obs_tok, self.time_tok, _coefficients(coef), noise, draws, self.routing_sums,
-                                  self.scene_logits)
+        return self.kernel.sample(self.obs_tok, self.time_memory, _coefficients(coef), noise, draws,
+                                  self.routing_sums, self.scene_logits)
 
 
 @cache
@@ -171,7 +172,8 @@ class NativeBackend:
         self._params = list(net.parameters())  # the denoiser's parameter set is fixed
         self._version: tuple | None = None
         self._kernels: dict[int, native.Kernel] = {}  # batch size -> kernel
-        self._time: dict[tuple[int, ...], Tensor] = {}  # schedule -> time tokens [S, d]
+        # schedule -> its time tokens [S, d] and their cross-attention keys/values [L, S, 2d]
+        self._time: dict[tuple[int, ...], tuple[Tensor, Tensor]] = {}
 
     def __getstate__(self) -> dict:
         """Copies and pickles (``copy.deepcopy(policy)``) leave the caches behind: bound kernels hold
@@ -206,14 +208,15 @@ class NativeBackend:
             if b not in self._kernels:
                 self._kernels[b] = native.Kernel(net, b)
             if coef.timesteps not in self._time:
-                self._time[coef.timesteps] = net.encode_time(torch.tensor(coef.timesteps)).contiguous()
+                time_tok = net.encode_time(torch.tensor(coef.timesteps)).contiguous()
+                self._time[coef.timesteps] = time_tok, self._kernels[b].time_memory(time_tok)
             obs_tok = net.encode_obs(obs).contiguous()
             scene_logits = None
             if native.routes_by_scene(net.config):  # once per decision: [L, B, N], per layer's router
                 scene = net.scene_encoding(obs_tok)
                 scene_logits = torch.stack([layer.ffn.scene_logits(scene) for layer in net.layers]).float()
                 scene_logits = scene_logits.contiguous()
-        return NativeDecision(self._kernels[b], obs_tok, self._time[coef.timesteps], coef.timesteps,
+        return NativeDecision(self._kernels[b], obs_tok, *self._time[coef.timesteps], coef.timesteps,
                               _capture_buffer(net, obs) if capture else None, scene_logits)
 
 

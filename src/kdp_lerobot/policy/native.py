@@ -442,6 +442,8 @@ def _load(path: Path) -> ctypes.CDLL:
     lib.kdp_workspace_floats.restype = i64
     lib.kdp_denoise.argtypes = [ptr] * 9
     lib.kdp_denoise.restype = ctypes.c_int
+    lib.kdp_time_memory.argtypes = [ptr, ptr, ptr, i64, ptr]
+    lib.kdp_time_memory.restype = ctypes.c_int
     lib.kdp_sample.argtypes = [ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr, ptr]
     lib.kdp_sample.restype = ctypes.c_int
     return lib
@@ -542,14 +544,26 @@ class Kernel:
                              pred.data_ptr(), self.work.data_ptr(), self._capture(capture), self._scene(scene_logits))
         return pred
 
-    def sample(self, obs_tok: Tensor, time_tok: Tensor, coef: Tensor, noise: Tensor, draws: Tensor,
+    def time_memory(self, time_tok: Tensor) -> Tensor:
+        """The cross-attention keys/values of a schedule's time tokens [S, d] -> [L, S, 2d]: they depend
+        on the step only, so a backend computes them once per schedule and every decision reuses them."""
+        if time_tok.dim() != 2:
+            raise ValueError(f"KDP kernel: time_tok must be [steps, {self.d['d']}], got shape {tuple(time_tok.shape)}")
+        s = time_tok.shape[0]
+        out = torch.empty(self.d["L"], s, 2 * self.d["d"], dtype=torch.float32)
+        self.lib.kdp_time_memory(self.dims, self.ptrs, _check(time_tok, "time_tok", (s, self.d["d"])), s,
+                                 out.data_ptr())
+        return out
+
+    def sample(self, obs_tok: Tensor, time_memory: Tensor, coef: Tensor, noise: Tensor, draws: Tensor,
                capture: Tensor | None = None, scene_logits: Tensor | None = None) -> Tensor:
-        """The reverse process from ``noise`` [B, H, A] (returns a new tensor): time tokens [S, d], the
-        :func:`coefficient_table` [S, C_COUNT], the scheduler's draws [S, B, H, A]."""
+        """The reverse process from ``noise`` [B, H, A] (returns a new tensor): the steps' time memory
+        [L, S, 2d] (:meth:`time_memory`), the :func:`coefficient_table` [S, C_COUNT], the scheduler's
+        draws [S, B, H, A]."""
         s = coef.shape[0]
         sample = noise.to(torch.float32, copy=True).contiguous()
         self.lib.kdp_sample(self.dims, self.ptrs, _check(obs_tok, "obs_tok", self.obs_shape),
-                            _check(time_tok, "time_tok", (s, self.d["d"])), s,
+                            _check(time_memory, "time_memory", (self.d["L"], s, 2 * self.d["d"])), s,
                             _check(coef, "coef", (s, len(COEFFICIENTS))), _check(draws, "draws", (s, *self.sample_shape)),
                             _check(sample, "noise", self.sample_shape), self.work.data_ptr(), self._capture(capture),
                             self._scene(scene_logits))

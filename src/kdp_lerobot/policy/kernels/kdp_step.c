@@ -25,8 +25,10 @@
 
 const char *kdp_layout(void) { return KDP_LAYOUT; }
 
-#define NB 64 /* output columns per register block */
-#define RB 4  /* rows per register block */
+/* A register block: RB rows x NB columns of accumulators (16 AVX-512 registers). RB = 8 covers a
+ * decision's 8 action tokens, so each weight is read once per matmul and feeds 8 FMAs. */
+#define NB 32 /* output columns per register block */
+#define RB 8  /* rows per register block */
 
 /* acc[rb][NB] += x[rb rows, K] @ W[K, n0:n0+NB]; inlined per constant rb so that the compiler keeps
  * acc in vector registers (the hot loop of every matmul here). */
@@ -55,6 +57,10 @@ static void linear(const float *restrict x, int64_t R, int64_t K, const float *r
             const float *xr = x + r0 * K;
             if (nb == NB) {
                 switch (rb) {
+                    case 8: block(8, acc, xr, K, W + n0, N); break;
+                    case 7: block(7, acc, xr, K, W + n0, N); break;
+                    case 6: block(6, acc, xr, K, W + n0, N); break;
+                    case 5: block(5, acc, xr, K, W + n0, N); break;
                     case 4: block(4, acc, xr, K, W + n0, N); break;
                     case 3: block(3, acc, xr, K, W + n0, N); break;
                     case 2: block(2, acc, xr, K, W + n0, N); break;
@@ -171,15 +177,17 @@ int64_t kdp_workspace_floats(const int64_t *dims) {
     /* x, y, q, att, gathered rows, expert output: R*d each; qkv 3*R*d; hidden R*hid (the wider of
        a routed and the shared expert); score row; router logits R*N; top-k weights and indices
        2*R*k; members N*R; counts N; prediction R*A; memory keys/values of the observation tokens
-       L*B*(M-1)*2d and of the time token L*2d. */
+       L*B*(M-1)*2d and of one time token L*2d (kdp_denoise's). */
     return 9 * R * d + R * hid + srow + R * N + 2 * R * k + N * R + N + R * dims[D_A] +
            L * dims[D_B] * (M - 1) * 2 * d + L * 2 * d;
 }
 
 /* Pointers into the workspace (same order as kdp_workspace_floats counts them). */
 typedef struct {
-    float *x, *y, *q, *att, *rows, *eout, *qkv, *hbuf, *srow, *logits, *gate, *pred, *okv, *tkv;
+    float *x, *y, *q, *att, *rows, *eout, *qkv, *hbuf, *srow, *logits, *gate, *pred, *okv, *tkv_buf;
     int32_t *topi, *members, *count;
+    const float *tkv;   /* this step's time-token keys/values: layer l's [2d] at tkv + l * tkv_stride */
+    int64_t tkv_stride;
     const float *scene; /* the caller's scene logits [L, B, N] (ROUTE_SCENE, ROUTE_TOKEN_SCENE), else NULL */
 } Work;
 
@@ -192,9 +200,11 @@ static Work carve(const int64_t *dims, float *w) {
     s.x = w; s.y = s.x + R * d; s.q = s.y + R * d; s.att = s.q + R * d; s.rows = s.att + R * d;
     s.eout = s.rows + R * d; s.qkv = s.eout + R * d; s.hbuf = s.qkv + 3 * R * d; s.srow = s.hbuf + R * hid;
     s.logits = s.srow + srow; s.gate = s.logits + R * N; s.pred = s.gate + R * k;
-    s.okv = s.pred + R * dims[D_A]; s.tkv = s.okv + L * dims[D_B] * (M - 1) * 2 * d;
-    s.topi = (int32_t *)(s.tkv + L * 2 * d); s.members = s.topi + R * k; s.count = s.members + N * R;
+    s.okv = s.pred + R * dims[D_A]; s.tkv_buf = s.okv + L * dims[D_B] * (M - 1) * 2 * d;
+    s.topi = (int32_t *)(s.tkv_buf + L * 2 * d); s.members = s.topi + R * k; s.count = s.members + N * R;
     s.scene = NULL;
+    s.tkv = s.tkv_buf;
+    s.tkv_stride = 2 * d;
     return s;
 }
 
@@ -207,12 +217,14 @@ static void observation_memory(const int64_t *dims, const float *const *w, const
     }
 }
 
-/* ... and of the time token [d] (once per step). */
-static void time_memory(const int64_t *dims, const float *const *w, const float *time_tok, Work *s) {
+/* ... and of the time tokens [S, d] -> out [L, S, 2d]. The time token depends only on the step, so
+ * the caller computes this once per schedule (kdp_time_memory), not once per decision and step. */
+static void time_memory(const int64_t *dims, const float *const *w, const float *time_tok, int64_t n_steps,
+                        float *out) {
     const int64_t d = dims[D_D];
     for (int64_t l = 0; l < dims[D_L]; l++) {
         const float *const *p = w + G_COUNT + l * L_COUNT;
-        linear(time_tok, 1, d, p[L_KV_T], 2 * d, p[L_KV_B], s->tkv + l * 2 * d, 0);
+        linear(time_tok, n_steps, d, p[L_KV_T], 2 * d, p[L_KV_B], out + l * n_steps * 2 * d, 0);
     }
 }
 
@@ -345,7 +357,7 @@ static void denoise(const int64_t *dims, const float *const *w, const float *sam
         /* Cross-attention to the memory. */
         layer_norm(s->x, R, d, p[L_LN2_W], p[L_LN2_B], s->y);
         linear(s->y, R, d, p[L_CQ_T], d, p[L_CQ_B], s->q, 0);
-        attend_memory(dims, s->q, s->tkv + l * 2 * d, s->okv + l * B * (dims[D_M] - 1) * 2 * d, s->att, s->srow);
+        attend_memory(dims, s->q, s->tkv + l * s->tkv_stride, s->okv + l * B * (dims[D_M] - 1) * 2 * d, s->att, s->srow);
         linear(s->att, R, d, p[L_CO_T], d, p[L_CO_B], s->x, 1);
         /* Feed-forward: MoE, or the dense FFN. */
         layer_norm(s->x, R, d, p[L_LN3_W], p[L_LN3_B], s->y);
@@ -372,28 +384,36 @@ int kdp_denoise(const int64_t *dims, const float *const *w, const float *obs_tok
     Work s = carve(dims, work);
     s.scene = scene_logits;
     observation_memory(dims, w, obs_tok, &s);
-    time_memory(dims, w, time_tok, &s);
+    time_memory(dims, w, time_tok, 1, s.tkv_buf);
     denoise(dims, w, sample, &s, capture);
     memcpy(pred, s.pred, (size_t)(dims[D_B] * dims[D_H] * dims[D_A]) * sizeof(float));
     return 0;
 }
 
+/* The time tokens' cross-attention keys/values of a schedule: time_tok [n_steps, d] -> out
+ * [L, n_steps, 2d], kdp_sample's time_memory. */
+int kdp_time_memory(const int64_t *dims, const float *const *w, const float *time_tok, int64_t n_steps, float *out) {
+    time_memory(dims, w, time_tok, n_steps, out);
+    return 0;
+}
+
 /* The reverse process of one decision: per step the denoiser, then the scheduler update as
  * kdp_lerobot.policy.sampling.scheduler_step computes it. sample [B*H*A] (the initial noise) is
- * updated in place. time_tok [n_steps, d]: the time token of every step; coef [n_steps, C_COUNT]
+ * updated in place. time_memory [L, n_steps, 2d]: kdp_time_memory of the steps' time tokens; coef [n_steps, C_COUNT]
  * (C_CLIP < 0: no clipping; C_PRED_SAMPLE != 0: the model predicts x0); noise [n_steps, B*H*A]: the
  * scheduler's draws, used where C_DRAW != 0 (drawn by the caller with the loop's generator order).
  * scene_logits [L, B, N]: the decision's scene logits (ROUTE_SCENE, ROUTE_TOKEN_SCENE), else NULL. */
-int kdp_sample(const int64_t *dims, const float *const *w, const float *obs_tok, const float *time_tok,
+int kdp_sample(const int64_t *dims, const float *const *w, const float *obs_tok, const float *time_memory,
                int64_t n_steps, const float *coef, const float *noise, float *sample, float *work, float *capture,
                const float *scene_logits) {
     const int64_t n = dims[D_B] * dims[D_H] * dims[D_A];
     Work s = carve(dims, work);
     s.scene = scene_logits;
+    s.tkv_stride = n_steps * 2 * dims[D_D];
     observation_memory(dims, w, obs_tok, &s);
     for (int64_t i = 0; i < n_steps; i++) {
         const float *c = coef + i * C_COUNT, *z = noise + i * n;
-        time_memory(dims, w, time_tok + i * dims[D_D], &s);
+        s.tkv = time_memory + i * 2 * dims[D_D];
         denoise(dims, w, sample, &s, capture);
         for (int64_t j = 0; j < n; j++) {
             float x0, eps;
