@@ -185,6 +185,26 @@ def test_kernel_follows_parameter_updates():
     torch.testing.assert_close(after, policy.model.sample_actions_reference(obs, noise), atol=1e-4, rtol=1e-4)
 
 
+def test_time_memory_is_cached_per_schedule_and_follows_parameter_updates():
+    """The time tokens' cross-attention keys/values are computed once per schedule and reused by every
+    decision; a change to the weights they come from must reach the next decision."""
+    policy = make_policy(noise_scheduler_type="DDIM", num_inference_steps=4)
+    obs, noise = torch.randn(2, 2, policy.config.observation_dim), torch.randn(2, 8, 2)
+    native_backend = policy.model.inference.native
+    first = policy.model.sample_actions(obs, noise=noise)
+    (cached,) = native_backend._time.values()
+    torch.testing.assert_close(policy.model.sample_actions(obs, noise=noise), first)
+    assert native_backend._time[next(iter(native_backend._time))] is cached  # reused, not recomputed
+    with torch.no_grad():
+        policy.model.denoiser.layers[0].cross_attn.kv.bias.add_(0.5)  # only the memory keys/values move
+    after = policy.model.sample_actions(obs, noise=noise)
+    assert not torch.allclose(after, first)
+    torch.testing.assert_close(after, policy.model.sample_actions_reference(obs, noise), atol=1e-4, rtol=1e-4)
+    kernel = next(iter(native_backend._kernels.values()))
+    with pytest.raises(ValueError, match=r"time_tok must be \[steps, "):
+        kernel.time_memory(cached[0][0])
+
+
 def test_policy_with_a_bound_kernel_can_be_copied():
     import copy
 
