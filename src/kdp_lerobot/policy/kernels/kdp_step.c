@@ -25,8 +25,9 @@
 
 const char *kdp_layout(void) { return KDP_LAYOUT; }
 
-/* A register block: RB rows x NB columns of accumulators (16 AVX-512 registers). RB = 8 covers a
- * decision's 8 action tokens, so each weight is read once per matmul and feeds 8 FMAs. */
+/* A register block: RB rows x NB columns of accumulators (16 AVX-512 registers; with AVX2 the
+ * compiler spills part of them). RB = 8 covers a decision's 8 action tokens, so each weight is read
+ * once per matmul and feeds 8 FMAs. */
 #define NB 32 /* output columns per register block */
 #define RB 8  /* rows per register block */
 
@@ -399,11 +400,11 @@ int kdp_time_memory(const int64_t *dims, const float *const *w, const float *tim
 
 /* The reverse process of one decision: per step the denoiser, then the scheduler update as
  * kdp_lerobot.policy.sampling.scheduler_step computes it. sample [B*H*A] (the initial noise) is
- * updated in place. time_memory [L, n_steps, 2d]: kdp_time_memory of the steps' time tokens; coef [n_steps, C_COUNT]
- * (C_CLIP < 0: no clipping; C_PRED_SAMPLE != 0: the model predicts x0); noise [n_steps, B*H*A]: the
+ * updated in place. tkv [L, n_steps, 2d]: kdp_time_memory of the steps' time tokens; coef
+ * [n_steps, C_COUNT] (C_CLIP < 0: no clipping; C_PRED_SAMPLE != 0: the model predicts x0); noise [n_steps, B*H*A]: the
  * scheduler's draws, used where C_DRAW != 0 (drawn by the caller with the loop's generator order).
  * scene_logits [L, B, N]: the decision's scene logits (ROUTE_SCENE, ROUTE_TOKEN_SCENE), else NULL. */
-int kdp_sample(const int64_t *dims, const float *const *w, const float *obs_tok, const float *time_memory,
+int kdp_sample(const int64_t *dims, const float *const *w, const float *obs_tok, const float *tkv,
                int64_t n_steps, const float *coef, const float *noise, float *sample, float *work, float *capture,
                const float *scene_logits) {
     const int64_t n = dims[D_B] * dims[D_H] * dims[D_A];
@@ -413,7 +414,7 @@ int kdp_sample(const int64_t *dims, const float *const *w, const float *obs_tok,
     observation_memory(dims, w, obs_tok, &s);
     for (int64_t i = 0; i < n_steps; i++) {
         const float *c = coef + i * C_COUNT, *z = noise + i * n;
-        s.tkv = time_memory + i * 2 * dims[D_D];
+        s.tkv = tkv + i * 2 * dims[D_D];
         denoise(dims, w, sample, &s, capture);
         for (int64_t j = 0; j < n; j++) {
             float x0, eps;
