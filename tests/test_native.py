@@ -194,7 +194,8 @@ def test_time_memory_is_cached_per_schedule_and_follows_parameter_updates():
     first = policy.model.sample_actions(obs, noise=noise)
     (cached,) = native_backend._time.values()
     torch.testing.assert_close(policy.model.sample_actions(obs, noise=noise), first)
-    assert native_backend._time[next(iter(native_backend._time))] is cached  # reused, not recomputed
+    (again,) = native_backend._time.values()
+    assert again is cached  # reused, not recomputed
     with torch.no_grad():
         policy.model.denoiser.layers[0].cross_attn.kv.bias.add_(0.5)  # only the memory keys/values move
     after = policy.model.sample_actions(obs, noise=noise)

@@ -358,7 +358,8 @@ static void denoise(const int64_t *dims, const float *const *w, const float *sam
         /* Cross-attention to the memory. */
         layer_norm(s->x, R, d, p[L_LN2_W], p[L_LN2_B], s->y);
         linear(s->y, R, d, p[L_CQ_T], d, p[L_CQ_B], s->q, 0);
-        attend_memory(dims, s->q, s->tkv + l * s->tkv_stride, s->okv + l * B * (dims[D_M] - 1) * 2 * d, s->att, s->srow);
+        attend_memory(dims, s->q, s->tkv + l * s->tkv_stride, s->okv + l * B * (dims[D_M] - 1) * 2 * d, s->att,
+                      s->srow);
         linear(s->att, R, d, p[L_CO_T], d, p[L_CO_B], s->x, 1);
         /* Feed-forward: MoE, or the dense FFN. */
         layer_norm(s->x, R, d, p[L_LN3_W], p[L_LN3_B], s->y);
@@ -401,8 +402,8 @@ int kdp_time_memory(const int64_t *dims, const float *const *w, const float *tim
 /* The reverse process of one decision: per step the denoiser, then the scheduler update as
  * kdp_lerobot.policy.sampling.scheduler_step computes it. sample [B*H*A] (the initial noise) is
  * updated in place. tkv [L, n_steps, 2d]: kdp_time_memory of the steps' time tokens; coef
- * [n_steps, C_COUNT] (C_CLIP < 0: no clipping; C_PRED_SAMPLE != 0: the model predicts x0); noise [n_steps, B*H*A]: the
- * scheduler's draws, used where C_DRAW != 0 (drawn by the caller with the loop's generator order).
+ * [n_steps, C_COUNT] (C_CLIP < 0: no clipping; C_PRED_SAMPLE != 0: the model predicts x0); noise
+ * [n_steps, B*H*A]: the scheduler's draws, used where C_DRAW != 0 (drawn by the caller with the loop's generator order).
  * scene_logits [L, B, N]: the decision's scene logits (ROUTE_SCENE, ROUTE_TOKEN_SCENE), else NULL. */
 int kdp_sample(const int64_t *dims, const float *const *w, const float *obs_tok, const float *tkv,
                int64_t n_steps, const float *coef, const float *noise, float *sample, float *work, float *capture,
