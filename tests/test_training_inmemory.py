@@ -354,6 +354,26 @@ def test_brake_weighting_draws_hard_brakes_more_often_within_each_task():
         brake_weights(cols["action"], 2.0, -1.5)
 
 
+def test_brake_min_speed_weights_only_the_hard_brakes_of_a_moving_ego():
+    from kdp_lerobot import spec
+    from kdp_lerobot.training.inmemory import brake_weights
+
+    _, cols = load_columns(REPO, SAMPLE)
+    speed = cols["observation.state"][:, spec.STATE_NAMES.index("speed")] * spec.MAX_SPEED
+    hard = cols["action"][:, 1] < -0.5
+    moving = speed >= 0.5
+    assert (hard & moving).any() and (hard & ~moving).any(), "the sample data holds both kinds of hard brake"
+    weights = brake_weights(cols["action"], 3.0, -0.5, cols["observation.state"], 0.5)
+    assert torch.equal(weights == 3.0, hard & moving) and bool((weights[~(hard & moving)] == 1.0).all())
+    # 0 keeps every hard brake, as without the state
+    assert torch.equal(brake_weights(cols["action"], 3.0, -0.5, cols["observation.state"], 0.0),
+                       brake_weights(cols["action"], 3.0, -0.5))
+    with pytest.raises(ValueError, match="brake-min-speed must lie"):
+        brake_weights(cols["action"], 2.0, -0.5, cols["observation.state"], -1.0)
+    with pytest.raises(ValueError, match="needs the frames' observation.state"):
+        brake_weights(cols["action"], 2.0, -0.5, None, 0.5)
+
+
 def test_history_noise_touches_only_the_past_actions_in_the_state():
     from kdp_lerobot import spec
     from kdp_lerobot.training.inmemory import history_columns
@@ -399,3 +419,13 @@ def test_brake_and_history_flags_train_are_recorded_and_resumed(tmp_path, capsys
     assert main(["--dataset-root", str(SAMPLE), "--output-dir", str(tmp_path / "bad"), "--history-noise", "-1",
                  "--no-progress"]) == 2
     assert "--history-noise must be" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    assert main(["--dataset-root", str(SAMPLE), "--output-dir", str(tmp_path / "bad"), "--brake-min-speed", "1",
+                 "--no-progress"]) == 2
+    assert "needs --brake-weight" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    gated = tmp_path / "gated"
+    assert _tiny(gated, "--brake-weight", "4", "--brake-min-speed", "0.5", steps=1) == 0
+    gated_record = json.loads((gated / "checkpoints" / "last" / "pretrained_model" / "kdp_train.json").read_text())
+    assert gated_record["brake_min_speed"] == 0.5 and record["brake_min_speed"] == 0.0
+    assert 0 < gated_record["brake_frames"] < record["brake_frames"], "standing hard brakes are left out"
+    assert main(["--resume", "--output-dir", str(gated), "--brake-min-speed", "1", "--no-progress"]) == 2
+    assert "brake_min_speed differs" in capsys.readouterr().err

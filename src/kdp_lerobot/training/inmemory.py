@@ -37,6 +37,9 @@ Options beyond ``lerobot-train``'s data path:
   ``--brake-threshold`` (a2 < -0.5 by default) are drawn W times as often as the others, within
   each task under ``--stratify``. The rare hard brakes at yield points are what the policies miss
   (docs/results.md, "The failures that repeat"); this gives them more of the gradient.
+  ``--brake-min-speed V`` (m/s, 0 = every hard brake, the default) weights only the hard brakes
+  recorded while the ego moves at V or faster: most of the expert's hard-brake labels hold a car
+  that already stands at a yield line, and drawing those more often teaches waiting.
 - ``--history-noise STD`` (0 = off): N(0, STD^2) noise on the past actions in ``observation.state``
   of every drawn sample (clipped to [-1, 1]), so the policy cannot predict its next action by
   copying the last ones (the copycat problem of imitation with an action history).
@@ -70,10 +73,10 @@ from kdp_lerobot import spec
 
 #: The kdp_train.json fields that define a run: ``--resume`` refuses to continue with other values.
 RUN_FIELDS = ("dataset_root", "repo_id", "policy_type", "overrides", "steps", "batch_size", "seed", "stratify",
-              "ema_decay", "init_from", "brake_weight", "brake_threshold", "history_noise")
+              "ema_decay", "init_from", "brake_weight", "brake_threshold", "brake_min_speed", "history_noise")
 #: Values of RUN_FIELDS for a kdp_train.json written before the field existed.
 LEGACY_RUN_VALUES = {"ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
-                     "history_noise": 0.0}
+                     "brake_min_speed": 0.0, "history_noise": 0.0}
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -210,15 +213,26 @@ def load_columns(repo_id: str, root: str | Path):
     return ds, columns
 
 
-def brake_weights(action: torch.Tensor, weight: float, threshold: float) -> torch.Tensor:
+def brake_weights(action: torch.Tensor, weight: float, threshold: float, state: torch.Tensor | None = None,
+                  min_speed: float = 0.0) -> torch.Tensor:
     """Per-frame sampling weights: ``weight`` for frames whose recorded action brakes harder than
-    ``threshold`` (a2 < threshold, a2 in [-1, 1]; the expert's label in DAgger data), 1 elsewhere."""
+    ``threshold`` (a2 < threshold, a2 in [-1, 1]; the expert's label in DAgger data), 1 elsewhere.
+    With ``min_speed`` > 0 (m/s) only frames whose ``observation.state`` (``state``) has the ego at
+    that speed or faster count as hard brakes."""
     if not weight > 0 or not math.isfinite(weight):
         raise ValueError(f"--brake-weight must be a finite number > 0 (1 = off), got {weight}")
     if not -1.0 < threshold < 1.0:
         raise ValueError(f"--brake-threshold must lie in (-1, 1) (a2 in [-1, 1]), got {threshold}")
-    accel = action[:, spec.ACTION_NAMES.index("accel")]
-    return torch.where(accel < threshold, torch.tensor(float(weight)), torch.tensor(1.0)).to(torch.float64)
+    if not 0.0 <= min_speed < spec.MAX_SPEED:
+        raise ValueError(f"--brake-min-speed must lie in [0, {spec.MAX_SPEED:.2f}) m/s (0 = every hard brake), "
+                         f"got {min_speed}")
+    hard = action[:, spec.ACTION_NAMES.index("accel")] < threshold
+    if min_speed > 0:
+        if state is None:
+            raise ValueError("--brake-min-speed needs the frames' observation.state")
+        speed = state[:, spec.STATE_NAMES.index("speed")] * spec.MAX_SPEED  # stored as speed / MAX_SPEED
+        hard = hard & (speed >= min_speed)
+    return torch.where(hard, torch.tensor(float(weight)), torch.tensor(1.0)).to(torch.float64)
 
 
 def history_columns() -> list[int]:
@@ -418,7 +432,7 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
           output_dir: str, seed: int = 0, save_freq: int | None = None, log_freq: int = 100,
           progress: bool = True, stratify: bool = False, ema_decay: float = 0.0, init_from: str | None = None,
           resume: bool = False, brake_weight: float = 1.0, brake_threshold: float = -0.5,
-          history_noise: float = 0.0) -> Path:
+          brake_min_speed: float = 0.0, history_noise: float = 0.0) -> Path:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from tqdm import tqdm
@@ -430,8 +444,12 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
         raise ValueError(f"steps and batch size must be >= 1, got {steps} and {batch_size}")
     if not 0.0 <= ema_decay < 1.0:
         raise ValueError(f"--ema-decay must be in [0, 1) (0 turns it off), got {ema_decay}")
-    if brake_weight != 1.0:
-        brake_weights(torch.zeros(1, len(spec.ACTION_NAMES)), brake_weight, brake_threshold)  # refuse before loading
+    if brake_weight != 1.0:  # refuse bad values before loading anything
+        brake_weights(torch.zeros(1, len(spec.ACTION_NAMES)), brake_weight, brake_threshold,
+                      torch.zeros(1, len(spec.STATE_NAMES)), brake_min_speed)
+    elif brake_min_speed != 0.0:
+        raise ValueError(f"--brake-min-speed {brake_min_speed} needs --brake-weight (the weight of the hard brakes "
+                         "it selects)")
     if history_noise < 0 or not math.isfinite(history_noise):
         raise ValueError(f"--history-noise must be a finite std >= 0 (0 = off), got {history_noise}")
     if init_from is not None:
@@ -439,7 +457,8 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
     record = {"dataset_root": str(dataset_root), "repo_id": repo_id, "policy_type": policy_type,
               "overrides": overrides, "steps": steps, "batch_size": batch_size, "seed": seed, "stratify": stratify,
               "ema_decay": float(ema_decay), "init_from": init_from, "brake_weight": float(brake_weight),
-              "brake_threshold": float(brake_threshold), "history_noise": float(history_noise)}
+              "brake_threshold": float(brake_threshold), "brake_min_speed": float(brake_min_speed),
+              "history_noise": float(history_noise)}
     if resume:
         saved, resume_dir = saved_record(out)
         _check_same_run(saved, record)
@@ -483,7 +502,8 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
             raise ValueError(f"--stratify needs a batch of at least one frame per task ({len(sampler.strata)}), "
                              f"got {batch_size}")
     if brake_weight != 1.0:
-        weights = brake_weights(columns["action"], brake_weight, brake_threshold)
+        weights = brake_weights(columns["action"], brake_weight, brake_threshold, columns["observation.state"],
+                                brake_min_speed)
         sampler.weight_frames(weights)
         record["brake_frames"] = int((weights != 1.0).sum())
     if history_noise > 0:
@@ -570,7 +590,7 @@ def _load_training_state(folder: Path, policy, optimizer, scheduler, gen, ema) -
 #: Defaults of the arguments that define a run; with --resume, those left out come from kdp_train.json.
 RUN_DEFAULTS = {"policy_type": "kdp", "policy": [], "steps": 10000, "batch_size": 64, "seed": 0, "stratify": False,
                 "ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
-                "history_noise": 0.0}
+                "brake_min_speed": 0.0, "history_noise": 0.0}
 
 
 def _interrupt(signum, frame):
@@ -608,6 +628,9 @@ def main(argv: list[str] | None = None) -> int:
                         "often as the others (within each task with --stratify); default: 1 (off)")
     p.add_argument("--brake-threshold", type=float, default=keep, metavar="A2",
                    help="with --brake-weight: a frame brakes hard when its a2 is below this; default: -0.5")
+    p.add_argument("--brake-min-speed", type=float, default=keep, metavar="V",
+                   help="with --brake-weight: only hard brakes recorded at V m/s or faster count (not those that "
+                        "hold a standing car); default: 0 (every hard brake)")
     p.add_argument("--history-noise", type=float, default=keep, metavar="STD",
                    help="add N(0, STD^2) noise to the past actions in observation.state of every drawn sample "
                         "(clipped to [-1, 1]; the actions to predict stay as recorded); default: 0 (off)")
@@ -639,7 +662,8 @@ def main(argv: list[str] | None = None) -> int:
                          run["batch_size"], run["output_dir"], run["seed"], run["save_freq"], run["log_freq"],
                          not run["no_progress"], stratify=run["stratify"], ema_decay=run["ema_decay"],
                          init_from=run["init_from"], resume=run["resume"], brake_weight=run["brake_weight"],
-                         brake_threshold=run["brake_threshold"], history_noise=run["history_noise"])
+                         brake_threshold=run["brake_threshold"], brake_min_speed=run["brake_min_speed"],
+                         history_noise=run["history_noise"])
         finally:
             if in_main_thread:
                 signal.signal(signal.SIGTERM, previous)
