@@ -13,7 +13,9 @@ the leader the expert follows (``SceneView.leader()``: the nearest car on the eg
 ``--every`` decisions; the last row is the end of the episode.
 
 With ``--dataset-root``: how often the dataset's labels brake hard (``a2`` below -0.5 and below
--0.9), per scenario: the share of frames a policy sees such a label in.
+-0.9), per scenario: the share of frames a policy sees such a label in, and how many of the hard
+brakes (``a2`` < -0.5) hold a standing ego (below ``--standing-speed`` m/s) rather than slow a
+moving one (the frames ``kdp-train --brake-min-speed`` leaves out or keeps).
 """
 
 from __future__ import annotations
@@ -63,23 +65,29 @@ def trace(args) -> None:
     env.close()
 
 
-def label_stats(root: str) -> None:
+def label_stats(root: str, standing_speed: float = 0.5) -> None:
     import pyarrow.parquet as pq
 
     files = sorted(glob.glob(str(Path(root) / "data" / "*" / "*.parquet")))
     if not files:
         raise SystemExit(f"braking_probe: no data/*/*.parquet under {root} (a LeRobot v3.0 dataset root?)")
     # one thread: pyarrow's reader threads can abort the interpreter at exit in a short script
-    tables = [pq.read_table(f, columns=["action", "scenario_index"], use_threads=False) for f in files]
+    tables = [pq.read_table(f, columns=["action", "observation.state", "scenario_index"], use_threads=False)
+              for f in files]
     a2 = np.concatenate([np.asarray(t.column("action").to_pylist(), dtype=np.float32)[:, 1] for t in tables])
+    speed_col = spec.STATE_NAMES.index("speed")
+    speed = spec.MAX_SPEED * np.concatenate(
+        [np.asarray(t.column("observation.state").to_pylist(), dtype=np.float32)[:, speed_col] for t in tables])
     k = np.concatenate([np.asarray(t.column("scenario_index").to_pylist()).astype(int).ravel() for t in tables])
     print(f"{root}: labels that brake hard\n")
-    print("| scenario | frames | a2 < -0.5 | a2 < -0.9 |")
-    print("|---|---|---|---|")
+    print(f"| scenario | frames | a2 < -0.5 | a2 < -0.9 | a2 < -0.5 frames | of them standing (< {standing_speed:g} m/s) |")
+    print("|---|---|---|---|---|---|")
     for i, scenario in enumerate(spec.SCENARIOS):
         m = k == i
         if m.any():
-            print(f"| {scenario} | {int(m.sum())} | {(a2[m] < -0.5).mean():.4f} | {(a2[m] < -0.9).mean():.4f} |")
+            hard = m & (a2 < -0.5)
+            print(f"| {scenario} | {int(m.sum())} | {(a2[m] < -0.5).mean():.4f} | {(a2[m] < -0.9).mean():.4f} | "
+                  f"{int(hard.sum())} | {int((hard & (speed < standing_speed)).sum())} |")
 
 
 def main() -> None:
@@ -93,11 +101,13 @@ def main() -> None:
     p.add_argument("--num-inference-steps", type=int, default=10)
     p.add_argument("--threads", type=spec.threads_arg, default=1)
     p.add_argument("--dataset-root", help="a LeRobot dataset root: the share of hard-braking labels")
+    p.add_argument("--standing-speed", type=float, default=0.5,
+                   help="with --dataset-root: a hard brake below this speed (m/s) holds a standing ego")
     args = p.parse_args()
     if not args.policy and not args.dataset_root:
         p.error("give --policy (trace an episode) or --dataset-root (label statistics)")
     if args.dataset_root:
-        label_stats(args.dataset_root)
+        label_stats(args.dataset_root, args.standing_speed)
     if args.policy:
         trace(args)
 
