@@ -34,7 +34,7 @@ def main(path: str) -> None:
             elsewhere = max(p[o][e] for o in names if o != k)
             ratios.append((p[k][e] / max(elsewhere, 1e-9), e, elsewhere))
         ratio, e, elsewhere = max(ratios)
-        print(f"| {k} | {e + 1} | {p[k][e]:.3f} | {elsewhere:.3f} | {min(ratio, 999):.1f} |")
+        print(f"| {k} | {e + 1} | {p[k][e]:.3f} | {elsewhere:.3f} | {min(ratio, 999):.2f} |")
 
 
 if __name__ == "__main__":
