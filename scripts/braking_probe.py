@@ -75,9 +75,8 @@ def label_stats(root: str, standing_speed: float = 0.5) -> None:
     tables = [pq.read_table(f, columns=["action", "observation.state", "scenario_index"], use_threads=False)
               for f in files]
     a2 = np.concatenate([np.asarray(t.column("action").to_pylist(), dtype=np.float32)[:, 1] for t in tables])
-    speed_col = spec.STATE_NAMES.index("speed")
-    speed = spec.MAX_SPEED * np.concatenate(
-        [np.asarray(t.column("observation.state").to_pylist(), dtype=np.float32)[:, speed_col] for t in tables])
+    speed = spec.ego_speed(np.concatenate(
+        [np.asarray(t.column("observation.state").to_pylist(), dtype=np.float32) for t in tables]))
     k = np.concatenate([np.asarray(t.column("scenario_index").to_pylist()).astype(int).ravel() for t in tables])
     print(f"{root}: labels that brake hard\n")
     print(f"| scenario | frames | a2 < -0.5 | a2 < -0.9 | a2 < -0.5 frames | of them standing (< {standing_speed:g} m/s) |")

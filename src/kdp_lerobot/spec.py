@@ -70,6 +70,12 @@ STATE_DIMS: tuple[Dim, ...] = tuple(_state_dims())
 STATE_NAMES: list[str] = [d.name for d in STATE_DIMS]
 STATE_DIM = len(STATE_DIMS)
 
+
+def ego_speed(state):
+    """The ego's speed in m/s from ``observation.state`` rows (``[..., STATE_DIM]``, numpy or torch),
+    which store it as speed / MAX_SPEED."""
+    return state[..., STATE_NAMES.index("speed")] * MAX_SPEED
+
 LIDAR_NAMES: list[str] = [f"lidar_{i * 360.0 / LIDAR_RAYS:g}deg" for i in range(LIDAR_RAYS)]
 LIDAR_DOC = (
     f"{LIDAR_RAYS} rays over 360 deg in the ego frame: ray i points at angle i * 1.5 deg measured "

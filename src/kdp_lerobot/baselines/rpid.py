@@ -285,7 +285,7 @@ class RPIDDriver:
         if state.shape != (spec.STATE_DIM,) or lidar.shape != (spec.LIDAR_RAYS,):
             raise ValueError(f"RPID expects agent_pos ({spec.STATE_DIM},) and environment_state "
                              f"({spec.LIDAR_RAYS},), got {state.shape} and {lidar.shape}")
-        v = float(state[_I["speed"]]) * spec.MAX_SPEED
+        v = float(spec.ego_speed(state))
         yaw_rate = float(state[_I["yaw_rate"]])
         wp = self.waypoints(state)
         path = Path(wp)

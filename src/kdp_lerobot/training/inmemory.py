@@ -38,8 +38,9 @@ Options beyond ``lerobot-train``'s data path:
   each task under ``--stratify``. The rare hard brakes at yield points are what the policies miss
   (docs/results.md, "The failures that repeat"); this gives them more of the gradient.
   ``--brake-min-speed V`` (m/s, 0 = every hard brake, the default) weights only the hard brakes
-  recorded while the ego moves at V or faster: most of the expert's hard-brake labels hold a car
-  that already stands at a yield line, and drawing those more often teaches waiting.
+  recorded while the ego moves at V or faster, leaving out the labels that hold a car already
+  standing at a yield line (two thirds of them in the shipped data). It did not stop the waiting
+  the weight brings (docs/results.md, "Hard brakes of a moving ego").
 - ``--history-noise STD`` (0 = off): N(0, STD^2) noise on the past actions in ``observation.state``
   of every drawn sample (clipped to [-1, 1]), so the policy cannot predict its next action by
   copying the last ones (the copycat problem of imitation with an action history).
@@ -230,8 +231,7 @@ def brake_weights(action: torch.Tensor, weight: float, threshold: float, state: 
     if min_speed > 0:
         if state is None:
             raise ValueError("--brake-min-speed needs the frames' observation.state")
-        speed = state[:, spec.STATE_NAMES.index("speed")] * spec.MAX_SPEED  # stored as speed / MAX_SPEED
-        hard = hard & (speed >= min_speed)
+        hard = hard & (spec.ego_speed(state) >= min_speed)
     return torch.where(hard, torch.tensor(float(weight)), torch.tensor(1.0)).to(torch.float64)
 
 
