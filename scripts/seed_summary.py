@@ -7,8 +7,10 @@ training seeds (``results.json`` in each), or those ``results.json`` files thems
 docs/results). Per scenario it prints the mean over seeds with the
 sample standard deviation across seeds (the training-seed spread, which single-run comparisons
 hide), each seed's own rate, and the pooled rate over all the seeds' episodes with its Wilson 95 %
-interval (the evaluation noise of the pooled estimate; it does not include the seed spread). The
-scenarios are those the benchmarks ran: In Ramp, Intersection, Roundabout, then ``Route``.
+interval (the evaluation noise of the pooled estimate; it does not include the seed spread), then
+the seed means of the collision rate, of the time-limit rate (episodes that ran out of time: a
+policy that waits or crawls) and of the average velocity. The scenarios are those the benchmarks
+ran: In Ramp, Intersection, Roundabout, then ``Route``.
 
 With exactly two models it also prints, per scenario, the difference of their seed means, how many
 seed pairings the first model wins, and the exact two-sided permutation p-value of the difference
@@ -52,8 +54,9 @@ def _load(place: str) -> dict:
 def summarize(models: list[tuple[str, list[dict]]]) -> str:
     """Markdown table: one row per model and scenario."""
     lines = ["| model | scenario | seeds | episodes per seed | success, mean +- sd over seeds | per seed | "
-             "pooled success [95 % CI] | collision, mean +- sd | per seed |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "pooled success [95 % CI] | collision, mean +- sd | per seed | time limit, mean | per seed | "
+             "avg velocity (m/s), mean |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for scenario in _scenarios(models):
         for label, results in models:
             rows = [r["summary"][scenario] for r in results if scenario in r["summary"]]
@@ -65,11 +68,17 @@ def summarize(models: list[tuple[str, list[dict]]]) -> str:
             wins = sum(round(s * k) for s, k in zip(succ, n))
             lo, hi = wilson_interval(wins, sum(n))
             sd = (lambda v: statistics.stdev(v) if len(v) > 1 else 0.0)
+            # older results files may lack these fields: "-" rather than a mean over fewer seeds
+            timeout = [m.get("time_limit_rate") for m in rows]
+            speed = [m.get("avg_velocity") for m in rows]
+            timeout_cells = ("-", "-") if None in timeout else (
+                f"{statistics.mean(timeout):.3f}", " / ".join(f"{t:.2f}" for t in timeout))
+            speed_cell = "-" if None in speed else f"{statistics.mean(speed):.2f}"
             lines.append(
                 f"| {label} | {scenario} | {len(rows)} | {'/'.join(map(str, sorted(set(n))))} | "
                 f"{statistics.mean(succ):.3f} +- {sd(succ):.3f} | {' / '.join(f'{s:.2f}' for s in succ)} | "
                 f"{wins / sum(n):.3f} [{lo:.2f}, {hi:.2f}] | {statistics.mean(coll):.3f} +- {sd(coll):.3f} | "
-                f"{' / '.join(f'{c:.2f}' for c in coll)} |")
+                f"{' / '.join(f'{c:.2f}' for c in coll)} | {timeout_cells[0]} | {timeout_cells[1]} | {speed_cell} |")
     return "\n".join(lines)
 
 

@@ -278,15 +278,21 @@ def test_seed_summary_means_spread_and_pooled_interval():
 
     mod = _script_module("seed_summary")
 
-    def result(success, collision):
-        return {"summary": {"InRamp": {"episodes": 10, "success_rate": success, "collision_rate": collision}}}
+    def result(success, collision, **extra):
+        return {"summary": {"InRamp": {"episodes": 10, "success_rate": success, "collision_rate": collision,
+                                       **extra}}}
 
-    table = mod.summarize([("M", [result(0.9, 0.1), result(1.0, 0.0)])]).splitlines()
+    table = mod.summarize([("M", [result(0.9, 0.1, time_limit_rate=0.0, avg_velocity=4.0),
+                                  result(1.0, 0.0, time_limit_rate=0.1, avg_velocity=5.5)])]).splitlines()
     assert len(table) == 3
     cells = [c.strip() for c in table[2].split("|")[1:-1]]
     lo, hi = wilson_interval(19, 20)
     assert cells == ["M", "InRamp", "2", "10", "0.950 +- 0.071", "0.90 / 1.00", f"0.950 [{lo:.2f}, {hi:.2f}]",
-                     "0.050 +- 0.071", "0.10 / 0.00"]
+                     "0.050 +- 0.071", "0.10 / 0.00", "0.050", "0.00 / 0.10", "4.75"]
+    # a results file without the time-limit or velocity fields (older benchmarks): "-", not a partial mean
+    cells = [c.strip() for c in mod.summarize([("M", [result(0.9, 0.1, time_limit_rate=0.0, avg_velocity=4.0),
+                                                      result(1.0, 0.0)])]).splitlines()[2].split("|")[1:-1]]
+    assert cells[-3:] == ["-", "-", "-"]
 
 
 def test_seed_summary_reads_folders_and_results_files(tmp_path):
