@@ -10,7 +10,8 @@ state, as DAgger would label it. Each printed row: the step, the ego's route pos
 the leader the expert follows (``SceneView.leader()``: the nearest car on the ego's path within
 60 m, its gap bumper to bumper along the path and its speed), then the policy's and the expert's accelerator
 ``a2`` (brake below 0, full brake at -1). Rows start at ``--from-s`` metres and come every
-``--every`` decisions; the last row is the end of the episode.
+``--every`` decisions; the last row is the end of the episode. A last table averages both
+accelerators over every decision of the episode, apart for decisions with and without a leader.
 
 With ``--dataset-root``: how often the dataset's labels brake hard (``a2`` below -0.5 and below
 -0.9), per scenario: the share of frames a policy sees such a label in, and how many of the hard
@@ -46,6 +47,7 @@ def trace(args) -> None:
     print("| step | s (m) | speed (m/s) | leader: gap (m), speed (m/s) | policy a2 | expert a2 |")
     print("|---|---|---|---|---|---|")
     step, done, row = 0, False, None
+    pairs = {"no leader": [], "a leader": []}  # (policy a2, expert a2) of every decision
     while not done:
         label = expert.act([env], [obs])[0]
         action = actor.act([env], [obs])[0]
@@ -53,6 +55,7 @@ def trace(args) -> None:
         gap, v_lead = scene.leader()
         row = (f"| {step} | {scene.ego.s:.1f} | {scene.ego.speed:.2f} | "
                f"{'-' if np.isinf(gap) else f'{gap:.1f}, {v_lead:.2f}'} | {action[1]:+.2f} | {label[1]:+.2f} |")
+        pairs["no leader" if np.isinf(gap) else "a leader"].append((action[1], label[1]))
         if scene.ego.s >= args.from_s and step % args.every == 0:
             print(row)
             row = None
@@ -62,6 +65,12 @@ def trace(args) -> None:
     if row is not None:
         print(row)
     print(f"\nend: {'success' if info['is_success'] else info.get('termination') or 'time limit'} after {step} decisions")
+    # the whole episode, every decision: does the policy accelerate as much as its teacher would?
+    print("\n| decisions | count | mean policy a2 | mean expert a2 |\n|---|---|---|---|")
+    for name, got in pairs.items():
+        if got:
+            policy_a2, expert_a2 = np.mean(got, axis=0)
+            print(f"| {name} | {len(got)} | {policy_a2:+.3f} | {expert_a2:+.3f} |")
     env.close()
 
 
