@@ -2,8 +2,10 @@
 
     .venv/bin/python scripts/failure_modes.py --policy checkpoints/kdp_small --episodes 100 --scenarios Intersection,Roundabout --out docs/results/failures_kdp_small_junctions.json
 
-Runs one env per episode (seed 100000 + i, the benchmark's evaluation seeds; the sampler's noise
-seeded with the episode seed), DDIM-10 unless told otherwise. A crash is classified from the pose
+Runs the episodes (seed 100000 + i, the benchmark's evaluation seeds; the sampler's noise seeded
+with the episode seed) in waves of ``--batch-envs`` envs stepped together, as ``kdp-benchmark``
+does, DDIM-10 unless told otherwise. A finished env is not stepped again, so each failure is
+classified from its env's state at the end of its own episode. A crash is classified from the pose
 of the car that was hit, in the ego's frame at the moment of the crash:
 
 * rear-end: the other car is ahead (forward offset > 0), in line (lateral offset < 1.5 m) and heading
@@ -69,9 +71,14 @@ def main() -> None:
     p.add_argument("--num-inference-steps", type=int, default=10)
     p.add_argument("--temporal-ensemble-coeff", type=ensemble_coeff_arg, default=None, metavar="COEFF|off",
                    help="as in kdp-benchmark (default: the checkpoint's)")
+    p.add_argument("--batch-envs", type=int, default=10,
+                   help="envs stepped together, one policy call per step for all of them (the episodes do not "
+                        "depend on it: each has its own sampler generator)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="write the per-episode records as JSON")
     args = p.parse_args()
+    if args.episodes < 1 or args.batch_envs < 1:
+        p.error(f"--episodes and --batch-envs must be >= 1, got {args.episodes} and {args.batch_envs}")
     torch.set_num_threads(args.threads)
     try:
         actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps,
@@ -79,23 +86,27 @@ def main() -> None:
     except ValueError as err:
         p.exit(2, f"{p.prog}: error: {err}\n")
     records = []
+    width = min(args.batch_envs, args.episodes) if actor.batched else 1
     for scenario in args.scenarios:
-        env = gym.make(spec.env_id(scenario))
-        for i in tqdm(range(args.episodes), desc=scenario):
-            # One env per wave: the sampler is seeded with this episode's seed; the env is left at
-            # its final state, which is what the classification reads.
-            (result,) = run_wave([env], actor, [EVAL_SEED_BASE + i], [])
-            if result.success:
-                continue
-            scene = env.unwrapped.scene()
-            if result.crashed:
-                rec = classify_crash(scene)
-            else:
-                rec = {"kind": "off road" if result.out_of_road else "time limit",
-                       "ego_speed": round(float(scene.ego.speed), 2), "ego_s": round(float(scene.ego.s), 1)}
-            records.append({"scenario": scenario, "seed": result.seed, **rec})
-            tqdm.write(json.dumps(records[-1]))
-        env.close()
+        envs = [gym.make(spec.env_id(scenario)) for _ in range(width)]
+        with tqdm(total=args.episodes, desc=scenario, unit="ep") as bar:
+            for start in range(0, args.episodes, width):
+                seeds = [EVAL_SEED_BASE + i for i in range(start, min(start + width, args.episodes))]
+                # run_wave leaves every env at its own episode's final state: the classification reads it
+                for env, result in zip(envs, run_wave(envs[: len(seeds)], actor, seeds, [])):
+                    if result.success:
+                        continue
+                    scene = env.unwrapped.scene()
+                    if result.crashed:
+                        rec = classify_crash(scene)
+                    else:
+                        rec = {"kind": "off road" if result.out_of_road else "time limit",
+                               "ego_speed": round(float(scene.ego.speed), 2), "ego_s": round(float(scene.ego.s), 1)}
+                    records.append({"scenario": scenario, "seed": result.seed, **rec})
+                    tqdm.write(json.dumps(records[-1]))
+                bar.update(len(seeds))
+        for env in envs:
+            env.close()
     counts = Counter((r["scenario"], r["kind"]) for r in records)
     kinds = sorted({k for _, k in counts})
     print(f"\n{args.episodes} episodes per scenario, failures by kind:\n")
