@@ -429,3 +429,62 @@ def test_brake_and_history_flags_train_are_recorded_and_resumed(tmp_path, capsys
     assert 0 < gated_record["brake_frames"] < record["brake_frames"], "standing hard brakes are left out"
     assert main(["--resume", "--output-dir", str(gated), "--brake-min-speed", "1", "--no-progress"]) == 2
     assert "brake_min_speed differs" in capsys.readouterr().err
+
+
+def test_keyframe_weights_mark_the_frames_where_a2_departs_from_the_last_applied_one():
+    from kdp_lerobot import spec
+    from kdp_lerobot.training.inmemory import keyframe_weights
+
+    _, cols = load_columns(REPO, SAMPLE)
+    change = cols["action"][:, 1] - cols["observation.state"][:, spec.STATE_NAMES.index("action_t-1.accel")]
+    key = change.abs() > 0.3
+    assert key.any() and (~key).any() and (change[key] > 0).any() and (change[key] < 0).any(), \
+        "the sample data holds keyframes of both signs (onsets of accelerating and of braking)"
+    weights = keyframe_weights(cols["action"], cols["observation.state"], 3.0, 0.3)
+    assert weights.dtype == torch.float64
+    assert torch.equal(weights == 3.0, key) and bool((weights[~key] == 1.0).all())
+    # a lower threshold keeps every keyframe of a higher one
+    wider = keyframe_weights(cols["action"], cols["observation.state"], 3.0, 0.1) == 3.0
+    assert bool(wider[key].all()) and int(wider.sum()) > int(key.sum())
+    with pytest.raises(ValueError, match="keyframe-weight must be"):
+        keyframe_weights(cols["action"], cols["observation.state"], 0.0, 0.3)
+    with pytest.raises(ValueError, match="keyframe-threshold must lie"):
+        keyframe_weights(cols["action"], cols["observation.state"], 2.0, 0.0)
+
+
+def test_keyframe_flags_are_recorded_resumed_and_multiply_with_the_brake_weight(tmp_path, capsys, one_thread):
+    import json
+
+    from kdp_lerobot.training import inmemory
+
+    def record(run):
+        return json.loads((run / "checkpoints" / "last" / "pretrained_model" / "kdp_train.json").read_text())
+
+    plain = tmp_path / "plain"
+    assert _tiny(plain, steps=1) == 0
+    assert (record(plain)["keyframe_weight"], record(plain)["keyframe_threshold"]) == (1.0, 0.3)
+    assert "keyframe_frames" not in record(plain)
+    run = tmp_path / "run"
+    seen = []
+    original = inmemory.WindowSampler.weight_frames
+    inmemory.WindowSampler.weight_frames = lambda self, w: (seen.append(w.clone()), original(self, w))[1]
+    try:
+        assert _tiny(run, "--keyframe-weight", "3", "--keyframe-threshold", "0.2", "--brake-weight", "2",
+                     "--save-freq", "1", steps=2) == 0
+    finally:
+        inmemory.WindowSampler.weight_frames = original
+    rec = record(run)
+    assert (rec["keyframe_weight"], rec["keyframe_threshold"]) == (3.0, 0.2)
+    assert 0 < rec["keyframe_frames"] < rec["frames"] and 0 < rec["brake_frames"] < rec["frames"]
+    (weights,) = seen
+    assert set(weights.unique().tolist()) <= {1.0, 2.0, 3.0, 6.0} and 6.0 in weights.tolist(), \
+        "a hard brake that is also a keyframe gets both weights"
+    assert int((weights % 3 == 0).sum()) == rec["keyframe_frames"]
+    assert main(["--resume", "--output-dir", str(run), "--keyframe-weight", "2", "--no-progress"]) == 2
+    assert "keyframe_weight differs" in capsys.readouterr().err
+    for flags, message in ((["--keyframe-weight", "0"], "--keyframe-weight must be"),
+                           (["--keyframe-weight", "2", "--keyframe-threshold", "2"], "--keyframe-threshold must lie"),
+                           (["--keyframe-threshold", "0.2"], "needs --keyframe-weight")):
+        assert main(["--dataset-root", str(SAMPLE), "--output-dir", str(tmp_path / "bad"), *flags,
+                     "--no-progress"]) == 2
+        assert message in capsys.readouterr().err and not (tmp_path / "bad").exists()

@@ -30,7 +30,7 @@ Options beyond ``lerobot-train``'s data path:
   ``pretrained_model`` then holds the EMA weights; the raw weights go to ``training_state/``.
 - ``--resume --output-dir DIR``: continue from ``DIR/checkpoints/last``. Arguments left out are
   taken from the saved ``kdp_train.json``; those given must equal it (dataset, policy type,
-  overrides, steps, batch size, seed, stratify, EMA decay, init, brake weighting, history noise). The run is then the same as
+  overrides, steps, batch size, seed, stratify, EMA decay, init, brake weighting, keyframe weighting, history noise). The run is then the same as
   an uninterrupted one (same batches, same noise, same weights). ``train_log.jsonl`` is appended
   to, after dropping entries past the checkpoint's step.
 - ``--brake-weight W`` (1 = off, the default): frames whose recorded action brakes harder than
@@ -41,6 +41,14 @@ Options beyond ``lerobot-train``'s data path:
   recorded while the ego moves at V or faster, leaving out the labels that hold a car already
   standing at a yield line (two thirds of them in the shipped data). It did not stop the waiting
   the weight brings (docs/results.md, "Hard brakes of a moving ego").
+- ``--keyframe-weight W`` (1 = off, the default): frames whose recorded accelerator label ``a2``
+  differs from the accelerator applied one decision before (``action_t-1.accel`` in
+  ``observation.state``) by more than ``--keyframe-threshold`` (0.3 by default, above the 0.1 action
+  noise of the DART data) are drawn W times as often, within each task under ``--stratify``. These
+  are the frames where copying the last action is wrong: the onsets of braking and of
+  accelerating, and in DAgger data the decisions where the expert disagrees with what was driven
+  (the keyframes of Wen et al., "Keyframe-Focused Visual Imitation Learning", 2021). Unlike
+  ``--brake-weight`` it favours no direction. With both flags a frame's weights multiply.
 - ``--history-noise STD`` (0 = off): N(0, STD^2) noise on the past actions in ``observation.state``
   of every drawn sample (clipped to [-1, 1]), so the policy cannot predict its next action by
   copying the last ones (the copycat problem of imitation with an action history).
@@ -74,10 +82,12 @@ from kdp_lerobot import spec
 
 #: The kdp_train.json fields that define a run: ``--resume`` refuses to continue with other values.
 RUN_FIELDS = ("dataset_root", "repo_id", "policy_type", "overrides", "steps", "batch_size", "seed", "stratify",
-              "ema_decay", "init_from", "brake_weight", "brake_threshold", "brake_min_speed", "history_noise")
+              "ema_decay", "init_from", "brake_weight", "brake_threshold", "brake_min_speed", "history_noise",
+              "keyframe_weight", "keyframe_threshold")
 #: Values of RUN_FIELDS for a kdp_train.json written before the field existed.
 LEGACY_RUN_VALUES = {"ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
-                     "brake_min_speed": 0.0, "history_noise": 0.0}
+                     "brake_min_speed": 0.0, "history_noise": 0.0, "keyframe_weight": 1.0,
+                     "keyframe_threshold": 0.3}
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -233,6 +243,18 @@ def brake_weights(action: torch.Tensor, weight: float, threshold: float, state: 
             raise ValueError("--brake-min-speed needs the frames' observation.state")
         hard = hard & (spec.ego_speed(state) >= min_speed)
     return torch.where(hard, torch.tensor(float(weight)), torch.tensor(1.0)).to(torch.float64)
+
+
+def keyframe_weights(action: torch.Tensor, state: torch.Tensor, weight: float, threshold: float) -> torch.Tensor:
+    """Per-frame sampling weights: ``weight`` for frames whose recorded accelerator ``a2`` differs
+    from the one applied a decision before (``action_t-1.accel`` in ``observation.state``) by more
+    than ``threshold``, 1 elsewhere."""
+    if not weight > 0 or not math.isfinite(weight):
+        raise ValueError(f"--keyframe-weight must be a finite number > 0 (1 = off), got {weight}")
+    if not 0.0 < threshold < 2.0:
+        raise ValueError(f"--keyframe-threshold must lie in (0, 2) (a change of a2 in [-1, 1]), got {threshold}")
+    change = action[:, spec.ACTION_NAMES.index("accel")] - state[:, spec.STATE_NAMES.index("action_t-1.accel")]
+    return torch.where(change.abs() > threshold, torch.tensor(float(weight)), torch.tensor(1.0)).to(torch.float64)
 
 
 def history_columns() -> list[int]:
@@ -432,7 +454,8 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
           output_dir: str, seed: int = 0, save_freq: int | None = None, log_freq: int = 100,
           progress: bool = True, stratify: bool = False, ema_decay: float = 0.0, init_from: str | None = None,
           resume: bool = False, brake_weight: float = 1.0, brake_threshold: float = -0.5,
-          brake_min_speed: float = 0.0, history_noise: float = 0.0) -> Path:
+          brake_min_speed: float = 0.0, history_noise: float = 0.0, keyframe_weight: float = 1.0,
+          keyframe_threshold: float = 0.3) -> Path:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from tqdm import tqdm
@@ -452,13 +475,19 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
                          "it selects)")
     if history_noise < 0 or not math.isfinite(history_noise):
         raise ValueError(f"--history-noise must be a finite std >= 0 (0 = off), got {history_noise}")
+    keyframe_weights(torch.zeros(1, len(spec.ACTION_NAMES)), torch.zeros(1, len(spec.STATE_NAMES)),
+                     keyframe_weight, keyframe_threshold)  # refuse bad values before loading anything
+    if keyframe_weight == 1.0 and keyframe_threshold != 0.3:
+        raise ValueError(f"--keyframe-threshold {keyframe_threshold} needs --keyframe-weight (the weight of the "
+                         "keyframes it selects)")
     if init_from is not None:
         init_from = str(Path(init_from).resolve())
     record = {"dataset_root": str(dataset_root), "repo_id": repo_id, "policy_type": policy_type,
               "overrides": overrides, "steps": steps, "batch_size": batch_size, "seed": seed, "stratify": stratify,
               "ema_decay": float(ema_decay), "init_from": init_from, "brake_weight": float(brake_weight),
               "brake_threshold": float(brake_threshold), "brake_min_speed": float(brake_min_speed),
-              "history_noise": float(history_noise)}
+              "history_noise": float(history_noise), "keyframe_weight": float(keyframe_weight),
+              "keyframe_threshold": float(keyframe_threshold)}
     if resume:
         saved, resume_dir = saved_record(out)
         _check_same_run(saved, record)
@@ -501,11 +530,18 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
         if batch_size < len(sampler.strata):
             raise ValueError(f"--stratify needs a batch of at least one frame per task ({len(sampler.strata)}), "
                              f"got {batch_size}")
+    weights = None
     if brake_weight != 1.0:
         weights = brake_weights(columns["action"], brake_weight, brake_threshold, columns["observation.state"],
                                 brake_min_speed)
-        sampler.weight_frames(weights)
         record["brake_frames"] = int((weights != 1.0).sum())
+    if keyframe_weight != 1.0:
+        keyframes = keyframe_weights(columns["action"], columns["observation.state"], keyframe_weight,
+                                     keyframe_threshold)
+        record["keyframe_frames"] = int((keyframes != 1.0).sum())
+        weights = keyframes if weights is None else weights * keyframes
+    if weights is not None:
+        sampler.weight_frames(weights)
     if history_noise > 0:
         sampler.add_history_noise(history_noise, history_columns())
     opt_cfg = cfg.get_optimizer_preset()
@@ -590,7 +626,7 @@ def _load_training_state(folder: Path, policy, optimizer, scheduler, gen, ema) -
 #: Defaults of the arguments that define a run; with --resume, those left out come from kdp_train.json.
 RUN_DEFAULTS = {"policy_type": "kdp", "policy": [], "steps": 10000, "batch_size": 64, "seed": 0, "stratify": False,
                 "ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
-                "brake_min_speed": 0.0, "history_noise": 0.0}
+                "brake_min_speed": 0.0, "history_noise": 0.0, "keyframe_weight": 1.0, "keyframe_threshold": 0.3}
 
 
 def _interrupt(signum, frame):
@@ -634,6 +670,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--history-noise", type=float, default=keep, metavar="STD",
                    help="add N(0, STD^2) noise to the past actions in observation.state of every drawn sample "
                         "(clipped to [-1, 1]; the actions to predict stay as recorded); default: 0 (off)")
+    p.add_argument("--keyframe-weight", type=float, default=keep, metavar="W",
+                   help="draw the frames whose recorded a2 differs from the last applied one (action_t-1.accel) "
+                        "by more than --keyframe-threshold W times as often (within each task with --stratify); "
+                        "default: 1 (off)")
+    p.add_argument("--keyframe-threshold", type=float, default=keep, metavar="D",
+                   help="with --keyframe-weight: the change of a2 that makes a frame a keyframe; default: 0.3")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --output-dir from checkpoints/last; other run arguments, if given, "
                         "must equal the saved kdp_train.json")
@@ -663,7 +705,8 @@ def main(argv: list[str] | None = None) -> int:
                          not run["no_progress"], stratify=run["stratify"], ema_decay=run["ema_decay"],
                          init_from=run["init_from"], resume=run["resume"], brake_weight=run["brake_weight"],
                          brake_threshold=run["brake_threshold"], brake_min_speed=run["brake_min_speed"],
-                         history_noise=run["history_noise"])
+                         history_noise=run["history_noise"], keyframe_weight=run["keyframe_weight"],
+                         keyframe_threshold=run["keyframe_threshold"])
         finally:
             if in_main_thread:
                 signal.signal(signal.SIGTERM, previous)
