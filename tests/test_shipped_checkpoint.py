@@ -46,6 +46,21 @@ def test_shipped_checkpoint_is_the_documented_model(shipped_vs_random):
     assert actor.config.noise_scheduler_type == "DDIM" and actor.config.num_inference_steps == 10
 
 
+def test_shipped_checkpoint_samples_as_measured(shipped_checkpoint):
+    """``lerobot-eval --policy.path`` takes the sampler from config.json: the shipped checkpoint
+    keeps the one every number in docs/results.md was measured with (DDIM-10, ensembling 0.01),
+    not the training default DDPM-100, with which it crashes in 0.18 of the Roundabout episodes
+    (docs/results.md, "The shipped checkpoint with the paper's sampler")."""
+    from kdp_lerobot.policy.configuration_kdp import KDPConfig
+    from kdp_lerobot.policy.modeling_kdp import KDPPolicy
+
+    cfg = KDPConfig.from_pretrained(str(shipped_checkpoint))
+    assert (cfg.noise_scheduler_type, cfg.num_inference_steps, cfg.temporal_ensemble_coeff) == ("DDIM", 10, 0.01)
+    assert KDPConfig().noise_scheduler_type == "DDPM" and KDPConfig().num_inference_steps is None  # the paper's
+    policy = KDPPolicy.from_pretrained(str(shipped_checkpoint))
+    assert type(policy.model.noise_scheduler).__name__ == "DDIMScheduler" and policy.model.num_inference_steps == 10
+
+
 def test_shipped_checkpoint_records_the_documented_training(shipped_checkpoint):
     """recipes/README.md, "Hard-brake weighting": kdp-train's record of the run matches the recipe."""
     import json
