@@ -643,7 +643,7 @@ def test_fast_weights_follow_parameter_updates(small_policy):
     torch.testing.assert_close(after, reference, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize(("scheduler_type", "steps"), [("DDPM", None), ("DDIM", 10)])
+@pytest.mark.parametrize(("scheduler_type", "steps"), [("DDPM", None), ("DDIM", 10), ("DDIM", 25)])
 def test_fast_sampling_matches_reference_sampling(scheduler_type, steps):
     torch.manual_seed(0)
     policy = KDPPolicy(make_config(noise_scheduler_type=scheduler_type, num_inference_steps=steps)).eval()

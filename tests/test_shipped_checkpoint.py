@@ -56,7 +56,8 @@ def test_shipped_checkpoint_samples_as_measured(shipped_checkpoint):
 
     cfg = KDPConfig.from_pretrained(str(shipped_checkpoint))
     assert (cfg.noise_scheduler_type, cfg.num_inference_steps, cfg.temporal_ensemble_coeff) == ("DDIM", 10, 0.01)
-    assert KDPConfig().noise_scheduler_type == "DDPM" and KDPConfig().num_inference_steps is None  # the paper's
+    default = KDPConfig()  # the paper's sampler, for training
+    assert (default.noise_scheduler_type, default.num_inference_steps) == ("DDPM", None)
     policy = KDPPolicy.from_pretrained(str(shipped_checkpoint))
     assert type(policy.model.noise_scheduler).__name__ == "DDIMScheduler" and policy.model.num_inference_steps == 10
 
