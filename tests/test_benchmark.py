@@ -176,7 +176,7 @@ def test_sampling_policy_episodes_do_not_depend_on_batching(shipped_checkpoint):
     assert [e["reward"] for e in other["episodes"]] != [e["reward"] for e in three["episodes"]]
 
 
-def test_episode_noise_from_the_command_line(shipped_checkpoint, tmp_path, capsys):
+def test_sampler_settings_from_the_command_line(shipped_checkpoint, tmp_path, capsys):
     """kdp-benchmark --sampler-noise episode: the checkpoint's sampler replays each episode's first
     draws; its episodes still depend only on their seeds."""
     actor = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDPM", 5, sampler_noise="episode")
@@ -197,6 +197,17 @@ def test_episode_noise_from_the_command_line(shipped_checkpoint, tmp_path, capsy
     assert bm.main(["--policy", str(shipped_checkpoint), "--episodes", "1", "--noise-scheduler", "DDPM",
                     "--sampler-temperature", "0", "--no-progress"]) == 2
     assert "use noise_scheduler_type=DDIM" in capsys.readouterr().err
+    # DDIM with fresh noise at every step (eta 0.5): per-episode generators, so batch-independent too
+    eta = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDIM", 5, ddim_eta=0.5)
+    assert eta.policy.config.ddim_eta == 0.5 and all(eta.policy.model.coefficients().draws_noise)
+    one = bm.benchmark(eta, ["Roundabout"], 2, batch_envs=1, progress=False, max_episode_steps=8)
+    two = bm.benchmark(eta, ["Roundabout"], 2, batch_envs=2, progress=False, max_episode_steps=8)
+    assert [e["reward"] for e in one["episodes"]] == pytest.approx([e["reward"] for e in two["episodes"]], rel=1e-5)
+    assert bm.main(["--policy", str(shipped_checkpoint), "--scenarios", "InRamp", "--episodes", "1",
+                    "--max-episode-steps", "3", "--ddim-eta", "0.5", "--no-progress"]) == 0
+    assert bm.main(["--policy", str(shipped_checkpoint), "--episodes", "1", "--noise-scheduler", "DDPM",
+                    "--ddim-eta", "0.5", "--no-progress"]) == 2
+    assert "ddim_eta=0.5 is DDIM's noise share" in capsys.readouterr().err
 
 
 def test_temporal_ensembling_from_the_command_line(shipped_checkpoint, tmp_path):

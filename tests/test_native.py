@@ -104,14 +104,15 @@ def test_kernel_step_matches_module(variant, batch):
 
 
 @pytest.mark.parametrize(
-    ("scheduler", "steps", "prediction_type", "clip_sample"),
-    [("DDPM", None, "epsilon", True), ("DDIM", 10, "epsilon", True), ("DDPM", 20, "sample", True),
-     ("DDIM", 10, "sample", True), ("DDPM", 20, "epsilon", False)],
+    ("scheduler", "steps", "prediction_type", "clip_sample", "eta"),
+    [("DDPM", None, "epsilon", True, 0.0), ("DDIM", 10, "epsilon", True, 0.0), ("DDPM", 20, "sample", True, 0.0),
+     ("DDIM", 10, "sample", True, 0.0), ("DDPM", 20, "epsilon", False, 0.0), ("DDIM", 10, "epsilon", True, 0.5),
+     ("DDIM", 10, "sample", True, 1.0)],
 )
-def test_kernel_sampling_matches_reference(scheduler, steps, prediction_type, clip_sample):
+def test_kernel_sampling_matches_reference(scheduler, steps, prediction_type, clip_sample, eta):
     """The whole loop in one C call: same result as the module with diffusers' loop, same random draws."""
     policy = make_policy(noise_scheduler_type=scheduler, num_inference_steps=steps, prediction_type=prediction_type,
-                         clip_sample=clip_sample)
+                         clip_sample=clip_sample, ddim_eta=eta)
     obs = torch.randn(2, 2, policy.config.observation_dim)
     noise = torch.randn(2, 8, 2)
     assert policy.model.inference.choose(obs) is policy.model.inference.native

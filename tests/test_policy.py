@@ -643,10 +643,13 @@ def test_fast_weights_follow_parameter_updates(small_policy):
     torch.testing.assert_close(after, reference, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize(("scheduler_type", "steps"), [("DDPM", None), ("DDIM", 10), ("DDIM", 25)])
-def test_fast_sampling_matches_reference_sampling(scheduler_type, steps):
+@pytest.mark.parametrize(("scheduler_type", "steps", "eta"),
+                         [("DDPM", None, 0.0), ("DDIM", 10, 0.0), ("DDIM", 25, 0.0), ("DDIM", 10, 0.5),
+                          ("DDIM", 10, 1.0)])
+def test_fast_sampling_matches_reference_sampling(scheduler_type, steps, eta):
     torch.manual_seed(0)
-    policy = KDPPolicy(make_config(noise_scheduler_type=scheduler_type, num_inference_steps=steps)).eval()
+    policy = KDPPolicy(make_config(noise_scheduler_type=scheduler_type, num_inference_steps=steps,
+                                   ddim_eta=eta)).eval()
     with torch.no_grad():
         for p in policy.parameters():
             p.add_(torch.randn_like(p) * 0.05)
@@ -655,6 +658,31 @@ def test_fast_sampling_matches_reference_sampling(scheduler_type, steps):
     fast = policy.model.sample_actions(obs, noise=noise, generator=torch.Generator().manual_seed(5))
     ref = policy.model.sample_actions_reference(obs, noise, generator=torch.Generator().manual_seed(5))
     torch.testing.assert_close(fast, ref, atol=1e-4, rtol=1e-4)
+
+
+def test_ddim_eta_draws_noise_between_ode_and_ancestral_sampling():
+    """ddim_eta = 0 is deterministic given x_T; eta > 0 draws at every step (the generators decide),
+    and eta = 1 uses the DDPM posterior's variance on the strided steps."""
+    torch.manual_seed(0)
+    policy = KDPPolicy(make_config(noise_scheduler_type="DDIM", num_inference_steps=10)).eval()
+    obs = torch.randn(2, 2, STATE_DIM + ENV_DIM)
+    noise = torch.randn(2, 8, 2)
+
+    def run(eta: float, seed: int) -> torch.Tensor:
+        policy.model.config.ddim_eta = eta  # the coefficient tables are kept per (steps, eta)
+        return policy.model.sample_actions(obs, noise=noise.clone(), generator=torch.Generator().manual_seed(seed))
+
+    torch.testing.assert_close(run(0.0, 1), run(0.0, 2))
+    assert not torch.allclose(run(0.5, 1), run(0.5, 2))
+    torch.testing.assert_close(run(0.5, 1), run(0.5, 1))
+    coef = KDPPolicy(make_config(noise_scheduler_type="DDIM", num_inference_steps=10, ddim_eta=1.0)).model.coefficients()
+    assert all(coef.draws_noise) and coef.sigma[-1] == 0.0 and min(coef.sigma[:-1]) > 0
+    ddpm = KDPPolicy(make_config(noise_scheduler_type="DDPM", num_inference_steps=10)).model.coefficients()
+    assert coef.sigma[:-1] == pytest.approx(ddpm.sigma[:-1], rel=1e-5)  # the same variance, strided
+    with pytest.raises(ValueError, match="ddim_eta must be between 0 and 1"):
+        make_config(noise_scheduler_type="DDIM", ddim_eta=1.5)
+    with pytest.raises(ValueError, match="use noise_scheduler_type=DDIM"):
+        make_config(noise_scheduler_type="DDPM", ddim_eta=0.5)
 
 
 def test_batched_decisions_equal_single_decisions(small_policy):

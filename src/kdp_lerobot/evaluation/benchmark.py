@@ -153,9 +153,10 @@ def ensemble_coeff_arg(text: str) -> float | str:
 def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | None = None,
                       num_inference_steps: int | None = None, require_type: str | None = None,
                       sampler_noise: str | None = None, sampler_temperature: float | None = None,
-                      temporal_ensemble_coeff: float | str | None = None) -> PolicyActor:
+                      temporal_ensemble_coeff: float | str | None = None,
+                      ddim_eta: float | None = None) -> PolicyActor:
     """A checkpoint directory as an actor, with the sampler overrides the CLIs offer
-    (``sampler_noise``, ``sampler_temperature``: kdp only, see ``KDPConfig``;
+    (``sampler_noise``, ``sampler_temperature``, ``ddim_eta``: kdp only, see ``KDPConfig``;
     ``temporal_ensemble_coeff``: kdp and act; :data:`ENSEMBLE_OFF` runs a checkpoint that sets it
     without ensembling).
 
@@ -179,7 +180,8 @@ def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | Non
             raise ValueError(f"--temporal-ensemble-coeff: a {config['type']!r} policy has no temporal ensembling")
         overrides["temporal_ensemble_coeff"] = None if temporal_ensemble_coeff == ENSEMBLE_OFF else temporal_ensemble_coeff
     for flag, key, value in (("--sampler-noise", "sampler_noise", sampler_noise),
-                             ("--sampler-temperature", "sampler_temperature", sampler_temperature)):
+                             ("--sampler-temperature", "sampler_temperature", sampler_temperature),
+                             ("--ddim-eta", "ddim_eta", ddim_eta)):
         if value is not None:
             if config["type"] != "kdp":
                 raise ValueError(f"{flag}: a {config['type']!r} policy has no {key} setting (kdp only)")
@@ -330,6 +332,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="kdp: fresh noise at every decision, or the episode's first draws replayed (default: the checkpoint's)")
     p.add_argument("--sampler-temperature", type=float, default=None,
                    help="kdp, DDIM: scale of the initial noise (0: one deterministic action per history; default: the checkpoint's)")
+    p.add_argument("--ddim-eta", type=float, default=None,
+                   help="kdp, DDIM: share of fresh noise per denoising step, 0 (deterministic) to 1 "
+                        "(default: the checkpoint's; the shipped KDP-small: 0)")
     p.add_argument("--temporal-ensemble-coeff", type=ensemble_coeff_arg, default=None, metavar="COEFF|off",
                    help="kdp, act: execute the weighted mean of the running plans' actions for this step "
                         "(ACT's temporal ensembling); 'off': without it, also where the checkpoint sets it "
@@ -352,7 +357,8 @@ def main(argv: list[str] | None = None) -> int:
             actor = load_policy_actor(args.policy, args.device, args.noise_scheduler, args.num_inference_steps,
                                       sampler_noise=args.sampler_noise,
                                       sampler_temperature=args.sampler_temperature,
-                                      temporal_ensemble_coeff=args.temporal_ensemble_coeff)
+                                      temporal_ensemble_coeff=args.temporal_ensemble_coeff,
+                                      ddim_eta=args.ddim_eta)
         result = benchmark(actor, scenarios, args.episodes, args.seed, args.batch_envs, not args.no_progress,
                            args.max_episode_steps)
     except ValueError as err:

@@ -235,7 +235,8 @@ class KDPConfig(PreTrainedConfig):
     # ----------------------------------------------------------------------------------------------
     # Noise scheduler (paper: DDPM, 100 steps, squared-cosine schedule, beta in [1e-4, 0.02]).
     # ----------------------------------------------------------------------------------------------
-    #: "DDPM" or "DDIM" (DDIM with eta = 0, deterministic, as in LeRobot's diffusion policy).
+    #: "DDPM" or "DDIM" (DDIM with eta = ``ddim_eta``, by default 0: deterministic, as in LeRobot's
+    #: diffusion policy).
     noise_scheduler_type: str = "DDPM"
     num_train_timesteps: int = 100
     #: diffusers beta schedule name. With "squaredcos_cap_v2" diffusers ignores beta_start/beta_end.
@@ -258,6 +259,10 @@ class KDPConfig(PreTrainedConfig):
     #: samples the learned action distribution, 0.0 is one deterministic action per observation
     #: history, near the distribution's median. Needs DDIM when not 1.0 (DDPM draws at every step).
     sampler_temperature: float = 1.0
+    #: DDIM's eta: the share of each step's noise that is drawn afresh, between the deterministic
+    #: ODE path (0.0, LeRobot's DDIM) and an ancestral sampler (1.0, DDPM's variance on the same
+    #: strided steps). Needs DDIM when not 0.
+    ddim_eta: float = 0.0
     #: Temporal ensembling (ACT's, through LeRobot's ``ACTTemporalEnsembler``): every decision still
     #: samples a whole plan, and the executed action is the weighted mean of what the plans still
     #: running say for this step, weight exp(-coeff * i) with i = 0 the oldest plan (0: equal weights,
@@ -410,6 +415,13 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(
                 f"sampler_temperature={self.sampler_temperature} scales DDIM's initial noise; "
                 f"{self.noise_scheduler_type} draws noise at every step: use noise_scheduler_type=DDIM"
+            )
+        if not 0.0 <= self.ddim_eta <= 1.0:
+            raise ValueError(f"ddim_eta must be between 0 and 1. Got {self.ddim_eta}.")
+        if self.ddim_eta != 0.0 and self.noise_scheduler_type != "DDIM":
+            raise ValueError(
+                f"ddim_eta={self.ddim_eta} is DDIM's noise share; {self.noise_scheduler_type} has none: "
+                "use noise_scheduler_type=DDIM"
             )
         if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
             raise ValueError(

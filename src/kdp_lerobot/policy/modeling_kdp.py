@@ -67,13 +67,13 @@ class KDPModel(nn.Module):
         self.num_inference_steps = config.num_inference_steps or config.num_train_timesteps
         # Not a submodule: the inference backends over the denoiser's own parameters.
         self.inference = Inference(self.denoiser)
-        self._coefficients: dict[int, StepCoefficients] = {}
+        self._coefficients: dict[tuple[int, float], StepCoefficients] = {}  # (steps, eta) -> table
 
     def coefficients(self) -> StepCoefficients:
-        n = self.num_inference_steps
-        if n not in self._coefficients:
-            self._coefficients[n] = schedule_coefficients(self.noise_scheduler, n)
-        return self._coefficients[n]
+        key = (self.num_inference_steps, self.config.ddim_eta)
+        if key not in self._coefficients:
+            self._coefficients[key] = schedule_coefficients(self.noise_scheduler, *key)
+        return self._coefficients[key]
 
     def build_obs(self, batch: dict[str, Tensor]) -> Tensor:
         """Concatenate the observation features: [B, n_obs, obs_dim], with the state features of
@@ -174,7 +174,8 @@ class KDPModel(nn.Module):
                     ts = torch.full((obs.shape[0],), int(t), dtype=torch.long, device=obs.device)
                     pred, _ = self.denoiser(sample, ts, obs, category)
                     gen = generator if generator is None or isinstance(generator, torch.Generator) else list(generator)
-                    sample = self.noise_scheduler.step(pred, t, sample, generator=gen).prev_sample
+                    extra = {"eta": self.config.ddim_eta} if isinstance(self.noise_scheduler, DDIMScheduler) else {}
+                    sample = self.noise_scheduler.step(pred, t, sample, generator=gen, **extra).prev_sample
         finally:
             self.denoiser.train(was_training)
         return sample

@@ -9,7 +9,9 @@ the random draws, which come from the same generator in the same order):
 
 * DDPM: x0 = (x - sqrt(1 - abar_t) eps) / sqrt(abar_t), clipped; x_prev = c0 x0 + c1 x + sigma_t z,
   with diffusers' ``fixed_small`` variance and z drawn only for t > 0.
-* DDIM (eta = 0, as LeRobot calls it): x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps.
+* DDIM: x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev - s_t^2) eps + s_t z, with
+  s_t = eta sqrt((1 - abar_prev) / (1 - abar_t) (1 - abar_t / abar_prev)); eta = 0 (LeRobot's DDIM)
+  draws nothing, eta > 0 draws z at every step, as diffusers does.
 """
 
 from __future__ import annotations
@@ -45,9 +47,12 @@ class StepCoefficients:
 
 
 def schedule_coefficients(
-    scheduler: DDPMScheduler | DDIMScheduler, num_inference_steps: int
+    scheduler: DDPMScheduler | DDIMScheduler, num_inference_steps: int, eta: float = 0.0
 ) -> StepCoefficients:
-    """Read the per-step update coefficients from a diffusers scheduler (calls ``set_timesteps``)."""
+    """Read the per-step update coefficients from a diffusers scheduler (calls ``set_timesteps``);
+    ``eta``: DDIM's noise share (``DDIMScheduler.step``'s argument)."""
+    if eta and not isinstance(scheduler, DDIMScheduler):
+        raise ValueError(f"eta={eta} is a DDIM setting; got {type(scheduler).__name__}")
     scheduler.set_timesteps(num_inference_steps)
     cfg = scheduler.config
     acp = scheduler.alphas_cumprod  # float32, as diffusers computes with it
@@ -59,8 +64,11 @@ def schedule_coefficients(
         if isinstance(scheduler, DDIMScheduler):
             prev = t - cfg.num_train_timesteps // scheduler.num_inference_steps
             a_prev = acp[prev] if prev >= 0 else scheduler.final_alpha_cumprod
-            cx0, cx, ceps = a_prev**0.5, 0.0, (1 - a_prev) ** 0.5
-            sig, draw = 0.0, False  # eta = 0
+            # diffusers' _get_variance, scaled by eta; with eta > 0 it draws at every step, the last
+            # one included (where the variance is 0), so the generators advance alike.
+            sig = eta * ((1 - a_prev) / (1 - a_t) * (1 - a_t / a_prev)) ** 0.5
+            cx0, cx, ceps = a_prev**0.5, 0.0, (1 - a_prev - sig**2) ** 0.5
+            draw = eta > 0
         elif isinstance(scheduler, DDPMScheduler):
             if cfg.variance_type != "fixed_small":
                 raise ValueError(f"Only variance_type='fixed_small' is supported. Got {cfg.variance_type!r}.")
