@@ -177,8 +177,9 @@ def test_sampling_policy_episodes_do_not_depend_on_batching(shipped_checkpoint):
 
 
 def test_sampler_settings_from_the_command_line(shipped_checkpoint, tmp_path, capsys):
-    """kdp-benchmark --sampler-noise episode: the checkpoint's sampler replays each episode's first
-    draws; its episodes still depend only on their seeds."""
+    """kdp-benchmark's sampler flags: --sampler-noise episode replays each episode's first draws,
+    --sampler-temperature and --ddim-eta need DDIM; with episode noise or eta > 0 the episodes still
+    depend only on their seeds."""
     actor = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDPM", 5, sampler_noise="episode")
     assert actor.config.sampler_noise == "episode" and actor.policy.config.sampler_noise == "episode"
     one = bm.benchmark(actor, ["Roundabout"], 2, batch_envs=1, progress=False, max_episode_steps=8)

@@ -168,13 +168,13 @@ class KDPModel(nn.Module):
         self.denoiser.eval()
         try:
             self.noise_scheduler.set_timesteps(self.num_inference_steps)
+            extra = {"eta": self.config.ddim_eta} if isinstance(self.noise_scheduler, DDIMScheduler) else {}
+            gen = generator if generator is None or isinstance(generator, torch.Generator) else list(generator)
             sample = noise
             with torch.no_grad():
                 for t in self.noise_scheduler.timesteps:
                     ts = torch.full((obs.shape[0],), int(t), dtype=torch.long, device=obs.device)
                     pred, _ = self.denoiser(sample, ts, obs, category)
-                    gen = generator if generator is None or isinstance(generator, torch.Generator) else list(generator)
-                    extra = {"eta": self.config.ddim_eta} if isinstance(self.noise_scheduler, DDIMScheduler) else {}
                     sample = self.noise_scheduler.step(pred, t, sample, generator=gen, **extra).prev_sample
         finally:
             self.denoiser.train(was_training)
