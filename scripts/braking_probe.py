@@ -31,16 +31,15 @@ from kdp_lerobot import spec
 
 
 def trace(args) -> None:
-    import gymnasium as gym
     import torch
 
     import kdp_lerobot  # noqa: F401  (registers the envs)
-    from kdp_lerobot.evaluation.benchmark import ExpertActor, load_policy_actor
+    from kdp_lerobot.evaluation.benchmark import ExpertActor, load_policy_actor, make_env
 
     torch.set_num_threads(args.threads)
     actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps)
     expert = ExpertActor("smooth")
-    env = gym.make(spec.env_id(args.scenario))
+    env = make_env(spec.env_id(args.scenario), actor)
     actor.reset([args.seed])
     obs, _ = env.reset(seed=args.seed)
     print(f"{args.policy} in {args.scenario}, seed {args.seed}\n")

@@ -29,14 +29,13 @@ import argparse
 import json
 from collections import Counter
 
-import gymnasium as gym
 import numpy as np
 import torch
 from tqdm import tqdm
 
 import kdp_lerobot  # noqa: F401  (registers the envs)
 from kdp_lerobot import spec
-from kdp_lerobot.evaluation.benchmark import ensemble_coeff_arg, load_policy_actor, run_wave
+from kdp_lerobot.evaluation.benchmark import ensemble_coeff_arg, load_policy_actor, make_env, run_wave
 from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
 
 
@@ -88,7 +87,7 @@ def main() -> None:
     records = []
     width = min(args.batch_envs, args.episodes) if actor.batched else 1
     for scenario in args.scenarios:
-        envs = [gym.make(spec.env_id(scenario)) for _ in range(width)]
+        envs = [make_env(spec.env_id(scenario), actor) for _ in range(width)]
         with tqdm(total=args.episodes, desc=scenario, unit="ep") as bar:
             for start in range(0, args.episodes, width):
                 seeds = [EVAL_SEED_BASE + i for i in range(start, min(start + width, args.episodes))]

@@ -40,11 +40,10 @@ def coeff_sweep(text: str) -> list:
 
 def drive(policies: list[str], listed: dict[str, list[int]], args) -> None:
     """Each checkpoint (once per ensembling value) drives the listed episodes of every scenario in one wave."""
-    import gymnasium as gym
     import torch
 
     import kdp_lerobot  # noqa: F401  (registers the envs)
-    from kdp_lerobot.evaluation.benchmark import load_policy_actor, run_wave
+    from kdp_lerobot.evaluation.benchmark import load_policy_actor, make_env, run_wave
 
     torch.set_num_threads(args.threads)
     print("\n| checkpoint | ensembling | scenario | solved | episode: outcome (S success, C crash, O off road, T time limit) |")
@@ -56,7 +55,7 @@ def drive(policies: list[str], listed: dict[str, list[int]], args) -> None:
         for scenario, seeds in listed.items():
             if not seeds:
                 continue
-            envs = [gym.make(spec.env_id(scenario)) for _ in seeds]
+            envs = [make_env(spec.env_id(scenario), actor) for _ in seeds]
             wave = run_wave(envs, actor, seeds, [])
             for env in envs:
                 env.close()

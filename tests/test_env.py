@@ -139,6 +139,60 @@ def test_lidar_in_env_is_ego_frame():
     assert obs["environment_state"][0] == pytest.approx(0.4, abs=1e-4)
 
 
+@pytest.mark.parametrize("heading", [0.0, 2.5])
+def test_lidar_doppler_reads_the_hit_cars_ground_relative_radial_speed(heading):
+    fwd = np.array([np.cos(heading), np.sin(heading)])
+    left = np.array([-fwd[1], fwd[0]])
+    origin = np.array([3.0, 4.0])
+    ahead = (origin + (20.0 + CAR_LENGTH / 2) * fwd, heading)  # on ray 0, coming closer at 10 m/s
+    beside = (origin + 10.0 * left, heading)  # on ray 60, driving parallel: no radial speed
+    behind = (origin - 15.0 * fwd, heading)  # on ray 120, standing still
+    boxes, vel = [ahead, beside, behind], [-10.0 * fwd, 6.0 * fwd, (0.0, 0.0)]
+    ranges, doppler = lidar_scan(origin, heading, boxes, CAR_LENGTH, CAR_WIDTH, velocities=vel)
+    np.testing.assert_array_equal(ranges, lidar_scan(origin, heading, boxes, CAR_LENGTH, CAR_WIDTH))
+    assert doppler.shape == (spec.LIDAR_RAYS,) and doppler.dtype == np.float32
+    assert doppler[0] == pytest.approx(-10.0 / spec.MAX_SPEED, abs=1e-5)
+    assert doppler[60] == pytest.approx(0.0, abs=1e-6)
+    assert doppler[120] == 0.0
+    assert np.all(doppler[ranges == 1.0] == 0.0)  # nothing hit, nothing moving
+    far = lidar_scan(origin, heading, boxes, CAR_LENGTH, CAR_WIDTH, velocities=[(40.0, 0.0)] * 3)[1]
+    assert np.abs(far).max() == pytest.approx(1.0)  # clipped to [-1, 1] (40 m/s > 80 km/h)
+    assert lidar_scan(origin, heading, [], CAR_LENGTH, CAR_WIDTH, velocities=[])[1].tolist() == [0.0] * spec.LIDAR_RAYS
+
+
+def test_lidar_doppler_env_option_appends_radial_speeds_and_keeps_the_episode():
+    def run(config):
+        env = gym.make("kdp_lerobot/Roundabout-v0", **({"config": config} if config else {}))
+        obs, _ = env.reset(seed=7)
+        expert, seen = RuleExpert(), [obs]
+        for _ in range(40):
+            obs, *_ = env.step(expert.act(env))
+            seen.append(obs)
+        return env, seen
+
+    env, doppler = run({"lidar_doppler": True})
+    _, plain = run(None)
+    space = env.observation_space["environment_state"]
+    assert space.shape == (spec.env_state_dim(True),) == (2 * spec.LIDAR_RAYS,)
+    assert all(env.observation_space.contains(o) for o in doppler)
+    for d, p in zip(doppler, plain):  # the option adds an input; it changes nothing else
+        np.testing.assert_array_equal(d["environment_state"][: spec.LIDAR_RAYS], p["environment_state"])
+        np.testing.assert_array_equal(d["agent_pos"], p["agent_pos"])
+    assert any(np.any(o["environment_state"][spec.LIDAR_RAYS:] != 0.0) for o in doppler)  # ring traffic moves
+    with pytest.raises(ValueError, match="lidar_doppler"):
+        gym.make("kdp_lerobot/InRamp-v0", config={"lidar_doppler": "yes"})
+
+
+def test_env_options_follow_the_feature_shapes():
+    plain = {"observation.state": (spec.STATE_DIM,), "observation.environment_state": (spec.LIDAR_RAYS,)}
+    doppler = {**plain, "observation.environment_state": (2 * spec.LIDAR_RAYS,)}
+    assert spec.env_options(plain) == {} and spec.env_options(doppler) == {"lidar_doppler": True}
+    assert spec.feature_mismatches(doppler, (2,)) == []
+    (problem,) = spec.feature_mismatches({**plain, "observation.environment_state": (100,)}, (2,))
+    assert "(100,)" in problem and "lidar_doppler=True" in problem
+    assert spec.env_state_names(True)[spec.LIDAR_RAYS] == "doppler_0deg"
+
+
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_same_seed_same_episode_bit_for_bit(env_id):
     def run(seed):

@@ -40,7 +40,7 @@ def make_policy(seed: int = 0, **kwargs) -> KDPPolicy:
     kwargs.setdefault("n_emb", 64)
     kwargs.setdefault("n_head", 2)
     kwargs.setdefault("n_layer", 2)
-    cfg = KDPConfig(device="cpu", **driving_features(), **kwargs)
+    cfg = KDPConfig(device="cpu", **driving_features(kwargs.pop("lidar_doppler", False)), **kwargs)
     policy = KDPPolicy(cfg).eval()
     with torch.no_grad():  # non-trivial weights everywhere (biases and LayerNorm affine included)
         for p in policy.parameters():
@@ -75,6 +75,8 @@ VARIANTS = [
     {"lidar_encoder": "ring"},  # the encoder runs in torch once per decision; the kernel reads its tokens
     {"lidar_encoder": "ring", "use_moe": False, "ring_channels": (4, 8)},
     {"lidar_encoder": "ring", "lidar_motion": True},  # the motion channel, also in torch
+    {"lidar_doppler": True},  # the Doppler LiDAR's two rings (features, not a config field)
+    {"lidar_doppler": True, "lidar_motion": True, "use_moe": False},
     {"shared_expert_hidden_dim": 128, "expert_hidden_dim": 64},  # a shared expert wider than the routed ones
     {"shared_expert_hidden_dim": 24, "router_input": "token"},  # ... and narrower
     {"shared_expert_hidden_dim": 40, "router_input": "token+scene", "n_experts": 4, "top_k": 1},

@@ -347,6 +347,34 @@ def test_lidar_motion_lets_the_current_token_see_the_previous_scan():
         torch.testing.assert_close(tok[:, 1], net.cond_encoder(direct + net.cond_pos_emb[:, 2]))
 
 
+def test_doppler_lidar_is_a_second_ring_at_the_same_bearings():
+    """With the Doppler LiDAR (480 values: ranges, then radial speeds) the ring encoder reads the two
+    halves as two channels of one ring of 240 rays (three with ``lidar_motion``, whose change is of
+    the ranges only); the linear encoder sees the 480 values as one vector."""
+    from kdp_lerobot.policy.configuration_kdp import driving_features
+
+    torch.manual_seed(0)
+    cfg = KDPConfig(device="cpu", lidar_encoder="ring", **driving_features(lidar_doppler=True))
+    assert cfg.lidar_rings == 2 and make_config().lidar_rings == 1
+    net = KDPPolicy(cfg).model.denoiser.eval()
+    assert (net.n_rays, net.n_rings, net.lidar_emb.convs[0].in_channels) == (ENV_DIM, 2, 2)
+    obs = torch.rand(3, 2, STATE_DIM + 2 * ENV_DIM)
+    with torch.no_grad():
+        tok = net.encode_obs(obs)
+        rings = torch.stack([obs[..., STATE_DIM:STATE_DIM + ENV_DIM], obs[..., STATE_DIM + ENV_DIM:]], dim=-2)
+        direct = net.lidar_emb(rings) + net.obs_emb(obs[..., :STATE_DIM])
+        torch.testing.assert_close(tok, net.cond_encoder(direct + net.cond_pos_emb[:, 1:]))
+        speeds = obs.clone()
+        speeds[..., STATE_DIM + ENV_DIM:] = 0.0  # the radial speeds reach the tokens
+        assert not torch.allclose(net.encode_obs(speeds), tok)
+    motion = KDPPolicy(KDPConfig(device="cpu", lidar_encoder="ring", lidar_motion=True,
+                                 **driving_features(lidar_doppler=True))).model.denoiser
+    assert motion.lidar_emb.convs[0].in_channels == 3
+    assert motion.encode_obs(obs).shape == (3, 2, cfg.n_emb)
+    linear = KDPPolicy(KDPConfig(device="cpu", lidar_encoder="linear", **driving_features(lidar_doppler=True)))
+    assert linear.model.denoiser.obs_emb.in_features == STATE_DIM + 2 * ENV_DIM
+
+
 @pytest.mark.parametrize("lidar_encoder", ["linear", "ring"])
 def test_each_lidar_encoder_overfits_a_tiny_batch(lidar_encoder):
     """Both encoders train (the ring's convolution weights get gradients and decay like matrices)."""

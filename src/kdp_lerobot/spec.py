@@ -84,6 +84,25 @@ LIDAR_DOC = (
     "in [0, 1], 1 = nothing within range. Road edges are not seen (they are in the state)."
 )
 
+#: The env option ``lidar_doppler=True`` appends one more value per ray to ``environment_state``.
+LIDAR_DOPPLER_NAMES: list[str] = [f"doppler_{i * 360.0 / LIDAR_RAYS:g}deg" for i in range(LIDAR_RAYS)]
+LIDAR_DOPPLER_DOC = (
+    f"Only with the env option `lidar_doppler=True`: {LIDAR_RAYS} more values, value {LIDAR_RAYS} + i = the "
+    "ground-relative radial speed of the car ray i hits (its velocity along the ray, as an ego-motion-compensated "
+    f"FMCW LiDAR or a radar reports it) / {MAX_SPEED:.2f} m/s, in [-1, 1], negative = coming closer, 0 where "
+    "nothing is hit or the car stands still (however the ego moves)."
+)
+
+
+def env_state_dim(lidar_doppler: bool = False) -> int:
+    """Length of ``environment_state``: the LiDAR's ranges, and with ``lidar_doppler`` its radial speeds."""
+    return 2 * LIDAR_RAYS if lidar_doppler else LIDAR_RAYS
+
+
+def env_state_names(lidar_doppler: bool = False) -> list[str]:
+    return LIDAR_NAMES + LIDAR_DOPPLER_NAMES if lidar_doppler else list(LIDAR_NAMES)
+
+
 ACTION_NAMES: list[str] = ["steer", "accel"]
 ACTION_DOC = (
     f"a1 in [-1, 1]: steering angle = {MAX_STEERING_DEG:g} deg * a1 (positive turns left). "
@@ -100,6 +119,7 @@ def feature_table_markdown() -> str:
     out = ["### `observation.state` (ego state + navigation, "
            f"{STATE_DIM} values)", "", *lines, "",
            f"### `observation.environment_state` (LiDAR, {LIDAR_RAYS} values)", "", LIDAR_DOC, "",
+           LIDAR_DOPPLER_DOC, "",
            "### `action` (2 values)", "", ACTION_DOC, ""]
     return "\n".join(out)
 
@@ -207,7 +227,20 @@ POLICY_INPUTS: dict[str, tuple[int, ...]] = {
     "observation.state": (STATE_DIM,),
     "observation.environment_state": (LIDAR_RAYS,),
 }
+#: Other shapes the env gives under an option: ``lidar_doppler=True`` doubles the LiDAR.
+POLICY_INPUT_OPTIONS: dict[str, dict[tuple[int, ...], dict]] = {
+    "observation.environment_state": {(env_state_dim(True),): {"lidar_doppler": True}},
+}
 POLICY_ACTION: tuple[int, ...] = (len(ACTION_NAMES),)
+
+
+def env_options(inputs: dict[str, tuple[int, ...]]) -> dict:
+    """The env config (``gym.make(..., config=...)``) whose observations have these shapes: a
+    checkpoint or dataset with the Doppler LiDAR needs ``{"lidar_doppler": True}``; ``{}`` otherwise."""
+    options: dict = {}
+    for key, shape in inputs.items():
+        options.update(POLICY_INPUT_OPTIONS.get(key, {}).get(tuple(shape), {}))
+    return options
 
 
 def feature_mismatches(inputs: dict[str, tuple[int, ...]], action: tuple[int, ...] | None) -> list[str]:
@@ -218,8 +251,10 @@ def feature_mismatches(inputs: dict[str, tuple[int, ...]], action: tuple[int, ..
         if key not in POLICY_INPUTS:
             problems.append(f"{key!r} {tuple(shape)} is not an observation of the driving env "
                             f"(it gives {', '.join(f'{k} {v}' for k, v in POLICY_INPUTS.items())})")
-        elif tuple(shape) != POLICY_INPUTS[key]:
-            problems.append(f"{key!r} has shape {tuple(shape)}, the driving env gives {POLICY_INPUTS[key]}")
+        elif tuple(shape) != POLICY_INPUTS[key] and tuple(shape) not in POLICY_INPUT_OPTIONS.get(key, {}):
+            others = "".join(f" or {s} with {', '.join(f'{k}={v}' for k, v in o.items())}"
+                             for s, o in POLICY_INPUT_OPTIONS.get(key, {}).items())
+            problems.append(f"{key!r} has shape {tuple(shape)}, the driving env gives {POLICY_INPUTS[key]}{others}")
     if not set(inputs) & set(POLICY_INPUTS):
         problems.append(f"none of the env's observations {sorted(POLICY_INPUTS)}")
     if action is None:

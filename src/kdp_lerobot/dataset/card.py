@@ -39,7 +39,7 @@ episodes are kept unless `--drop-failed`; the success rate in the table above is
 
 
 def card_text(repo_id: str, summary, seed: int, noise: float = 0.0, dagger: dict | None = None,
-              expert_style: str = "default") -> str:
+              expert_style: str = "default", lidar_doppler: bool = False) -> str:
     from kdp_lerobot.expert import EXPERT_STYLES
 
     changed = ", ".join(f"`{k}` {v:g}" for k, v in EXPERT_STYLES[expert_style].items())
@@ -69,6 +69,7 @@ dataset format v3.0, 10 frames per second (one frame per decision).
 ## Episodes
 
 Episode i of every scenario was recorded with env seed {seed} + i. Expert style: {style}.
+LiDAR: {"with the env option `lidar_doppler` (each ray's range, then its radial speed: " + str(spec.env_state_dim(True)) + " values; `kdp-record --lidar-doppler`)" if lidar_doppler else "ranges only (" + str(spec.LIDAR_RAYS) + " values)"}.
 Action noise (DART): {noise:g}
 ({"the env executed the expert's action plus correlated noise of this standard deviation, `executed_action`; `action` is the expert's command" if noise > 0 else "a DAgger round: `executed_action` is the expert's or the policy's action, see below" if dagger else "`action` is exactly what the env executed"}).
 
@@ -111,7 +112,7 @@ raw = datasets.load_dataset("parquet", data_dir="<this folder>/data", split="tra
 
 
 def write_card(root: str | Path, repo_id: str, summary, seed: int, noise: float = 0.0,
-               dagger: dict | None = None, expert_style: str = "default") -> Path:
+               dagger: dict | None = None, expert_style: str = "default", lidar_doppler: bool = False) -> Path:
     path = Path(root) / "README.md"
-    path.write_text(card_text(repo_id, summary, seed, noise, dagger, expert_style))
+    path.write_text(card_text(repo_id, summary, seed, noise, dagger, expert_style, lidar_doppler))
     return path

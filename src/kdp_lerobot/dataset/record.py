@@ -49,11 +49,13 @@ ROBOT_TYPE = "kdp_driving_car"
 IMAGE_KEY = "observation.images.top"
 
 
-def dataset_features(with_images: bool = False, image_shape=(240, 240, 3)) -> dict:
-    """LeRobot feature spec of a recorded dataset; names come from :mod:`kdp_lerobot.spec`."""
+def dataset_features(with_images: bool = False, image_shape=(240, 240, 3), lidar_doppler: bool = False) -> dict:
+    """LeRobot feature spec of a recorded dataset; names come from :mod:`kdp_lerobot.spec`.
+    ``lidar_doppler``: the env option of that name, which appends radial speeds to the LiDAR."""
     features = {
         "observation.state": {"dtype": "float32", "shape": (spec.STATE_DIM,), "names": spec.STATE_NAMES},
-        "observation.environment_state": {"dtype": "float32", "shape": (spec.LIDAR_RAYS,), "names": spec.LIDAR_NAMES},
+        "observation.environment_state": {"dtype": "float32", "shape": (spec.env_state_dim(lidar_doppler),),
+                                          "names": spec.env_state_names(lidar_doppler)},
         "action": {"dtype": "float32", "shape": (2,), "names": spec.ACTION_NAMES},
         "executed_action": {"dtype": "float32", "shape": (2,), "names": spec.ACTION_NAMES},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
@@ -313,11 +315,16 @@ def record(
     num_inference_steps: int | None = None,
     device: str = "cpu",
     expert_style: str = "default",
+    lidar_doppler: bool = False,
 ) -> Summary:
     """Record ``episodes`` expert episodes per scenario into a new dataset at ``root``.
 
     ``expert_style`` names the rule expert's style (``kdp_lerobot.expert.EXPERT_STYLES``), the
-    driver of expert recordings and the labeler of DAgger rounds.
+    driver of expert recordings and the labeler of DAgger rounds. ``lidar_doppler`` records with
+    the env option of that name (each LiDAR ray's radial speed after its range,
+    ``spec.LIDAR_DOPPLER_DOC``). A DAgger policy trained on the Doppler LiDAR needs it; one trained
+    on the plain LiDAR can drive either way (it reads the ranges), so a plain round can be
+    recorded again with the Doppler LiDAR, frame for frame.
 
     Episode ``i`` of every scenario uses seed ``seed + i``. Returns the summary, whose ``outcome``
     says what was kept where. Ctrl-C or SIGTERM (from the main thread) and exceptions stop the run
@@ -352,7 +359,7 @@ def record(
             keep_failed = False
     else:
         driver, dagger = _load_driver(policy, beta, noise, seed, episodes, noise_scheduler,
-                                      num_inference_steps, device)
+                                      num_inference_steps, device, lidar_doppler)
         if keep_failed is None:
             keep_failed = True
     scenarios = scenarios or list(spec.SCENARIOS)
@@ -384,6 +391,8 @@ def record(
             hf_datasets.disable_progress_bars()  # one bar per saved episode would drown ours
             for sc in scenarios:
                 kwargs = {"render_mode": "rgb_array"} if video else {}
+                if lidar_doppler:
+                    kwargs["config"] = {"lidar_doppler": True}
                 if max_episode_steps is not None:
                     kwargs["max_episode_steps"] = max_episode_steps
                 envs[sc] = gym.make(spec.env_id(sc), **kwargs)
@@ -393,7 +402,7 @@ def record(
                 image_shape = envs[scenarios[0]].render().shape
             with guard.deferred("creating the dataset"):
                 dataset = LeRobotDataset.create(
-                    repo_id=repo_id, fps=FPS, features=dataset_features(video, image_shape), root=target,
+                    repo_id=repo_id, fps=FPS, features=dataset_features(video, image_shape, lidar_doppler), root=target,
                     robot_type=ROBOT_TYPE, use_videos=video,
                     # PyAV decodes everywhere; torchcodec needs the system's FFmpeg libraries and
                     # otherwise prints a long traceback before LeRobot falls back to PyAV anyway.
@@ -450,18 +459,19 @@ def record(
                         summary.signum = guard.signum
                     _settle(summary, root, scratch, dataset is not None, stopped_cleanly,
                             lambda path: write_card(path, repo_id, summary, seed=seed, noise=noise, dagger=dagger,
-                                                         expert_style=expert_style))
+                                                         expert_style=expert_style, lidar_doppler=lidar_doppler))
                 finally:
                     if scratch is not None:  # the new recording if not swapped in, else the old dataset
                         shutil.rmtree(scratch, ignore_errors=True)
     return summary
 
 
-def _load_driver(policy, beta, noise, seed, episodes, noise_scheduler, num_inference_steps, device):
+def _load_driver(policy, beta, noise, seed, episodes, noise_scheduler, num_inference_steps, device,
+                 lidar_doppler=False):
     """DAgger mode's checks and the policy actor, all before anything is recorded; returns
     (actor, the round's metadata for the card)."""
     from kdp_lerobot.evaluation.benchmark import load_policy_actor
-    from kdp_lerobot.evaluation.checkpoint import check_pretrained_model
+    from kdp_lerobot.evaluation.checkpoint import check_pretrained_model, env_options_of
     from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
 
     if not 0.0 <= beta <= 1.0:
@@ -474,6 +484,9 @@ def _load_driver(policy, beta, noise, seed, episodes, noise_scheduler, num_infer
                          f"outside 0..{EVAL_SEED_BASE - 1} (seeds from {EVAL_SEED_BASE} are held out for "
                          "evaluation, kdp-benchmark)")
     config = check_pretrained_model(policy)
+    if env_options_of(config).get("lidar_doppler", False) and not lidar_doppler:
+        # (the other way round works: a policy of the plain LiDAR reads a Doppler env's ranges)
+        raise ValueError(f"{policy} was trained with the Doppler LiDAR; record its DAgger round with --lidar-doppler")
     sampler = None
     if "noise_scheduler_type" in config:
         noise_scheduler = noise_scheduler or "DDIM"
@@ -556,6 +569,12 @@ def merge(root: str | Path, sources: list[str | Path], repo_id: str = "local/kdp
             diff = sorted(set(meta["features"]) ^ set(metas[0]["features"]))
             raise ValueError(f"--merge: {src} and {sources[0]} have different features ({', '.join(diff)}); "
                              "recordings from before the expert_executed column do not merge with newer ones")
+        shapes = {k: (f["shape"], meta["features"][k]["shape"]) for k, f in metas[0]["features"].items()
+                  if list(f["shape"]) != list(meta["features"][k]["shape"])}
+        if shapes:
+            what = ", ".join(f"{k} {list(a)} against {list(b)}" for k, (a, b) in shapes.items())
+            raise ValueError(f"--merge: {src} and {sources[0]} have features of different shapes ({what}); "
+                             "a recording with --lidar-doppler merges only with others made with it")
     if os.path.lexists(root) and not overwrite:
         raise FileExistsError(f"dataset root {root} already exists; pass --overwrite to replace it")
     from lerobot.datasets.aggregate import aggregate_datasets
@@ -623,6 +642,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--video", action="store_true", help=f"also record rendered frames as {IMAGE_KEY}")
     p.add_argument("--expert-style", choices=list(EXPERT_STYLES), default="default",
                    help="the rule expert's driving style, as driver and as labeler (docs/expert.md)")
+    p.add_argument("--lidar-doppler", action="store_true",
+                   help="record with the env option lidar_doppler: each LiDAR ray's ground-relative radial speed "
+                        "after the ranges (observation.environment_state gets 480 values)")
     p.add_argument("--noise", type=float, default=0.0,
                    help="std of the correlated noise added to the executed action (DART); labels stay the expert's")
     p.add_argument("--policy", default=None,
@@ -678,7 +700,7 @@ def main(argv: list[str] | None = None) -> int:
                          max_episode_steps=getattr(args, "max_episode_steps", None), noise=args.noise,
                          policy=args.policy, beta=args.beta, noise_scheduler=args.noise_scheduler,
                          num_inference_steps=args.num_inference_steps, device=args.device,
-                         expert_style=args.expert_style)
+                         expert_style=args.expert_style, lidar_doppler=args.lidar_doppler)
     except (ValueError, FileExistsError) as err:
         print(f"kdp-record: error: {err}", file=sys.stderr)
         return 2
@@ -704,7 +726,7 @@ def main(argv: list[str] | None = None) -> int:
 # the options that only mean something while episodes are being recorded (argparse dest: the name
 # without "--", dashes as underscores)
 _RECORDING_FLAGS = ("--scenarios", "--episodes", "--seed", "--keep-failed", "--drop-failed", "--max-episode-steps",
-                    "--video", "--expert-style", "--noise", "--policy", "--beta", "--noise-scheduler",
+                    "--video", "--expert-style", "--lidar-doppler", "--noise", "--policy", "--beta", "--noise-scheduler",
                     "--num-inference-steps", "--device", "--threads")
 
 

@@ -69,6 +69,8 @@ class DrivingEnv(AbstractEnv):
                 "centering_position": [0.5, 0.5],
                 "render_center": None,  # world point to centre the view on; None follows the ego
                 "offscreen_rendering": True,
+                # environment_state adds each ray's ground-relative radial speed (spec.LIDAR_DOPPLER_DOC)
+                "lidar_doppler": False,
             }
         )
         return cfg
@@ -87,11 +89,21 @@ class DrivingEnv(AbstractEnv):
         self.observation_space = spaces.Dict(
             {
                 "agent_pos": spaces.Box(-spec.STATE_BOUND, spec.STATE_BOUND, shape=(spec.STATE_DIM,), dtype=np.float32),
-                "environment_state": spaces.Box(0.0, 1.0, shape=(spec.LIDAR_RAYS,), dtype=np.float32),
+                "environment_state": self._env_state_space(),
             }
         )
         self.observation_type = None
         self.action_type = None
+
+    def _env_state_space(self) -> spaces.Box:
+        """The LiDAR's ranges in [0, 1]; with ``lidar_doppler`` followed by radial speeds in [-1, 1]."""
+        doppler = self.config.get("lidar_doppler", False)
+        if not isinstance(doppler, bool):
+            raise ValueError(f"config['lidar_doppler'] must be True or False, got {doppler!r}")
+        if not doppler:
+            return spaces.Box(0.0, 1.0, shape=(spec.LIDAR_RAYS,), dtype=np.float32)
+        low = np.concatenate([np.zeros(spec.LIDAR_RAYS), -np.ones(spec.LIDAR_RAYS)]).astype(np.float32)
+        return spaces.Box(low, np.ones(2 * spec.LIDAR_RAYS, dtype=np.float32), dtype=np.float32)
 
     # Hooks for the scenarios -------------------------------------------------------------
     def _make_road(self) -> tuple[RoadNetwork, list[Route]]:
@@ -328,6 +340,10 @@ class DrivingEnv(AbstractEnv):
         state[k] = np.clip((self.goal_s - e.s) / spec.GOAL_SCALE, 0.0, 1.0)
         np.clip(state, -spec.STATE_BOUND, spec.STATE_BOUND, out=state)
         others = [(c_.pos, c_.heading) for c_ in self.cars]
+        if self.config["lidar_doppler"]:
+            vel = [(c_.v * np.cos(c_.heading), c_.v * np.sin(c_.heading)) for c_ in self.cars]
+            ranges, doppler = lidar_scan(e.pos, e.heading, others, CAR_LENGTH, CAR_WIDTH, velocities=vel)
+            return {"agent_pos": state, "environment_state": np.concatenate([ranges, doppler])}
         lidar = lidar_scan(e.pos, e.heading, others, CAR_LENGTH, CAR_WIDTH)
         return {"agent_pos": state, "environment_state": lidar}
 

@@ -35,12 +35,15 @@ def _task_id(text: str) -> str:
 class KDPDrivingEnv(EnvConfig):
     """The kdp_lerobot driving scenarios. ``task`` is one of InRamp-v0, Intersection-v0, Roundabout-v0
     (any spelling :func:`kdp_lerobot.spec.scenario_name` accepts, e.g. ``in_ramp`` or ``roundabout``),
-    or Route-v0, the continuous route of blocks (``env/route.py``)."""
+    or Route-v0, the continuous route of blocks (``env/route.py``). ``lidar_doppler=true`` gives
+    each LiDAR ray's radial speed after its range (480 values), for a policy trained on a recording
+    made with ``kdp-record --lidar-doppler``."""
 
     task: str | None = "InRamp-v0"
     fps: int = 10
     episode_length: int | None = None  # None: the scenario's own max_episode_steps
     render_mode: str = "rgb_array"
+    lidar_doppler: bool = False  # the env option of that name (docs/environment.md)
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(2,)),
@@ -59,6 +62,10 @@ class KDPDrivingEnv(EnvConfig):
             raise ValueError(f"env.task: {err}") from None
         if self.episode_length is not None and self.episode_length < 1:
             raise ValueError(f"env.episode_length must be >= 1, got {self.episode_length}")
+        if not isinstance(self.lidar_doppler, bool):
+            raise ValueError(f"env.lidar_doppler must be true or false, got {self.lidar_doppler!r}")
+        self.features["environment_state"] = PolicyFeature(
+            type=FeatureType.ENV, shape=(spec.env_state_dim(self.lidar_doppler),))
 
     @property
     def package_name(self) -> str:
@@ -69,4 +76,6 @@ class KDPDrivingEnv(EnvConfig):
         kwargs = {"render_mode": self.render_mode}
         if self.episode_length is not None:
             kwargs["max_episode_steps"] = self.episode_length
+        if self.lidar_doppler:
+            kwargs["config"] = {"lidar_doppler": True}
         return kwargs

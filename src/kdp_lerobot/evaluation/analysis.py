@@ -119,10 +119,9 @@ def plot_scenario(scenario_mean: dict[str, np.ndarray], path: Path,
 
 def analyze(actor, scenarios: list[str], episodes: int, out: Path, seed: int = EVAL_SEED_BASE,
             gif: bool = True, progress: bool = True) -> dict:
-    import gymnasium as gym
     from tqdm import tqdm
 
-    import kdp_lerobot  # noqa: F401
+    from kdp_lerobot.evaluation.benchmark import make_env
 
     if not getattr(actor.policy.config, "use_moe", False):
         raise ValueError("expert-activation analysis needs a kdp policy with use_moe=True")
@@ -130,7 +129,7 @@ def analyze(actor, scenarios: list[str], episodes: int, out: Path, seed: int = E
     temporal, scenario_mean, per_layer, outcomes = {}, {}, {}, {}
     with tqdm(total=episodes * len(scenarios), desc="routing analysis", disable=not progress) as bar:
         for sc in scenarios:
-            env = gym.make(spec.env_id(sc), render_mode="rgb_array" if gif else None)
+            env = make_env(spec.env_id(sc), actor, render_mode="rgb_array" if gif else None)
             all_w = []
             for i in range(episodes):
                 w, frames, info = rollout_routing(actor, env, seed + i, render=gif and i == 0)
@@ -279,11 +278,10 @@ def analyze_routes(actor, episodes: int, out: Path, seed: int = EVAL_SEED_BASE, 
                    driver: str = "policy") -> dict:
     """Expert activation along ``episodes`` routes (seeds ``seed + i``, ``batch_envs`` stepped together);
     see the module docstring. ``driver="expert"``: the rule expert drives, the policy is only asked."""
-    import gymnasium as gym
     from tqdm import tqdm
 
-    import kdp_lerobot  # noqa: F401
     from kdp_lerobot.env.route import BLOCK_TYPES, NEW_BLOCKS, TRAINED_BLOCKS
+    from kdp_lerobot.evaluation.benchmark import make_env
 
     if not getattr(actor.policy.config, "use_moe", False):
         raise ValueError("expert-activation analysis needs a kdp policy with use_moe=True")
@@ -303,7 +301,7 @@ def analyze_routes(actor, episodes: int, out: Path, seed: int = EVAL_SEED_BASE, 
     with tqdm(total=episodes, desc="route routing analysis", unit="route", disable=not progress) as bar:
         for start in range(0, episodes, batch_envs):
             seeds = [seed + i for i in range(start, min(start + batch_envs, episodes))]
-            envs = [gym.make(ROUTE_ENV, **kwargs) for _ in seeds]
+            envs = [make_env(ROUTE_ENV, actor, **kwargs) for _ in seeds]
             done = rollout_routes(actor, envs, seeds, expert if driver == "expert" else None)
             for env, s, (w, records, info) in zip(envs, seeds, done):
                 w = w.mean(axis=1)  # [T, E], mean over layers

@@ -29,11 +29,25 @@ from kdp_lerobot import spec
 from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE, EpisodeResult, markdown_table, summarize
 
 
+def make_env(env_id: str, actor=None, **kwargs):
+    """``gym.make(env_id, **kwargs)`` with the env options the actor's observations need
+    (``actor.env_config``: the Doppler LiDAR for a policy trained on it) merged into ``config``."""
+    import gymnasium as gym
+
+    import kdp_lerobot  # noqa: F401  (registers the envs)
+
+    config = {**getattr(actor, "env_config", {}), **kwargs.pop("config", {})}
+    if config:
+        kwargs["config"] = config
+    return gym.make(env_id, **kwargs)
+
+
 class ExpertActor:
     """The rule expert behind the same interface as a policy."""
 
     name = "expert"
     batched = False
+    env_config: dict = {}  # reads the scene, so any env options do
 
     def __init__(self, style: str = "default"):
         from kdp_lerobot.expert import RuleExpert, expert_config
@@ -52,6 +66,7 @@ class RPIDActor:
 
     name = "rpid"
     batched = False
+    env_config: dict = {}  # the plain LiDAR
 
     def __init__(self):
         from kdp_lerobot.baselines import RPIDDriver
@@ -91,6 +106,8 @@ class PolicyActor:
         self.policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
         self.policy.eval()
         self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=path)
+        #: the env options whose observations the policy was trained on (:func:`make_env`)
+        self.env_config = spec.env_options({k: tuple(f.shape) for k, f in cfg.input_features.items()})
         self.device = device
         self.generators = None  # per-episode sampler generators, set by reset(seeds)
 
@@ -115,9 +132,12 @@ class PolicyActor:
 
     def act(self, envs, obs_list) -> np.ndarray:
         torch = self.torch
+        lidar = np.stack([o["environment_state"] for o in obs_list])
+        if not self.env_config.get("lidar_doppler") and lidar.shape[1] == spec.env_state_dim(True):
+            lidar = lidar[:, : spec.LIDAR_RAYS]  # a Doppler env: a policy of the plain LiDAR reads its ranges
         batch = {
             "observation.state": torch.from_numpy(np.stack([o["agent_pos"] for o in obs_list])),
-            "observation.environment_state": torch.from_numpy(np.stack([o["environment_state"] for o in obs_list])),
+            "observation.environment_state": torch.from_numpy(lidar),
         }
         # the task strings, as lerobot-eval passes them (the task routing design needs them); callers
         # that time the policy on stored observations pass no envs (None) and get no task
@@ -267,10 +287,7 @@ def _torch_threads() -> int | None:
 
 def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_BASE, batch_envs: int = 8,
               progress: bool = True, max_episode_steps: int | None = None) -> dict:
-    import gymnasium as gym
     from tqdm import tqdm
-
-    import kdp_lerobot  # noqa: F401
 
     if episodes < 1 or batch_envs < 1:
         raise ValueError(f"episodes and batch_envs must be >= 1, got {episodes} and {batch_envs}")
@@ -282,7 +299,7 @@ def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_
     t_start = time.perf_counter()
     with tqdm(total=episodes * len(scenarios), desc=f"benchmark {actor.name}", unit="ep", disable=not progress) as bar:
         for sc in scenarios:
-            envs = [gym.make(_env_id(sc), **kwargs) for _ in range(width)]
+            envs = [make_env(_env_id(sc), actor, **kwargs) for _ in range(width)]
             lat = latencies.setdefault(sc, [])
             for start in range(0, episodes, width):
                 seeds = [seed + i for i in range(start, min(start + width, episodes))]
@@ -306,6 +323,7 @@ def benchmark(actor, scenarios: list[str], episodes: int, seed: int = EVAL_SEED_
         "summary": summary,
         "episodes": [{**r.to_dict(), **({"route": r.route} if hasattr(r, "route") else {})} for r in results],
         "seeds": f"{seed}..{seed + episodes - 1} per scenario",
+        "env_config": dict(getattr(actor, "env_config", {})),  # the options the envs were made with
         "wall_time_s": time.perf_counter() - t_start,
         "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
         "torch_threads": _torch_threads(),

@@ -514,6 +514,17 @@ class KDPConfig(PreTrainedConfig):
                                  f"convolutions); observation.environment_state has {lidar.shape[0]}.")
 
     @property
+    def lidar_rings(self) -> int:
+        """How many rings ``observation.environment_state`` holds: 2 for the driving env's Doppler
+        LiDAR (its option ``lidar_doppler``: the ranges, then each ray's radial speed, ``spec.
+        env_state_dim(True)`` values), else 1. The ring encoder reads them as input channels at the
+        same bearings; the linear encoder sees one vector either way."""
+        from kdp_lerobot import spec
+
+        lidar = self.env_state_feature
+        return 2 if lidar is not None and tuple(lidar.shape) == (spec.env_state_dim(True),) else 1
+
+    @property
     def observation_features(self) -> dict:
         """The observation features the denoiser consumes, in concatenation order (state, then env)."""
         features = {}
@@ -595,9 +606,10 @@ class KDPConfig(PreTrainedConfig):
         return None
 
 
-def driving_features() -> dict:
+def driving_features(lidar_doppler: bool = False) -> dict:
     """``input_features``/``output_features`` of the kdp_lerobot driving envs, for building a
-    config without a dataset: ``KDPConfig(**driving_features())``."""
+    config without a dataset: ``KDPConfig(**driving_features())``; ``lidar_doppler``: those of the
+    env option of that name (480 LiDAR values)."""
     from lerobot.configs import FeatureType, PolicyFeature
 
     from kdp_lerobot import spec
@@ -605,7 +617,7 @@ def driving_features() -> dict:
     return {
         "input_features": {
             "observation.state": PolicyFeature(FeatureType.STATE, (spec.STATE_DIM,)),
-            "observation.environment_state": PolicyFeature(FeatureType.ENV, (spec.LIDAR_RAYS,)),
+            "observation.environment_state": PolicyFeature(FeatureType.ENV, (spec.env_state_dim(lidar_doppler),)),
         },
         "output_features": {"action": PolicyFeature(FeatureType.ACTION, (len(spec.ACTION_NAMES),))},
     }

@@ -134,12 +134,16 @@ class KDPDenoiser(nn.Module):
             raise ValueError("config.lidar_encoder is unresolved: call config.validate_features() once its "
                              "input_features are set (KDPPolicy does).")
         if config.lidar_encoder == "ring":
-            # The LiDAR is the last feature of the observation vector (state, then env).
-            self.n_rays = config.env_state_feature.shape[0]
-            self.obs_emb = nn.Linear(obs_dim - self.n_rays, d) if obs_dim > self.n_rays else None
-            self.lidar_emb = RingEncoder(self.n_rays, d, config.ring_channels, 2 if config.lidar_motion else 1)
+            # The LiDAR is the last feature of the observation vector (state, then env): one ring of
+            # ranges, or (the Doppler LiDAR) the ranges and then each ray's radial speed.
+            self.n_lidar = config.env_state_feature.shape[0]
+            self.n_rings = config.lidar_rings
+            self.n_rays = self.n_lidar // self.n_rings
+            self.obs_emb = nn.Linear(obs_dim - self.n_lidar, d) if obs_dim > self.n_lidar else None
+            in_channels = self.n_rings + (1 if config.lidar_motion else 0)
+            self.lidar_emb = RingEncoder(self.n_rays, d, config.ring_channels, in_channels)
         else:
-            self.n_rays = 0
+            self.n_lidar = self.n_rays = 0
             self.obs_emb = nn.Linear(obs_dim, d)
         self.cond_pos_emb = nn.Parameter(torch.zeros(1, self.n_memory, d))
         self.cond_encoder = nn.Sequential(nn.Linear(d, 4 * d), nn.Mish(), nn.Linear(4 * d, d))
@@ -173,15 +177,17 @@ class KDPDenoiser(nn.Module):
 
     def encode_obs(self, obs: Tensor) -> Tensor:
         """obs [B, n_obs, obs_dim] (normalized, state then env) -> observation memory tokens [B, n_obs, d]."""
-        if self.n_rays:
-            lidar = obs[..., -self.n_rays:]
+        if self.n_lidar:
+            lidar = obs[..., -self.n_lidar:]
+            rings = lidar.unflatten(-1, (self.n_rings, self.n_rays))  # [B, n_obs, rings, R]
             if self.config.lidar_motion:
-                # Each ray's change since the previous step, scaled towards the scan's range.
-                motion = torch.diff(lidar, dim=1, prepend=lidar[:, :1])
-                lidar = torch.stack([lidar, LIDAR_MOTION_SCALE * motion], dim=-2)
-            tok = self.lidar_emb(lidar)
+                # Each ray's change of range since the previous step, scaled towards the scan's range.
+                ranges = rings[..., 0, :]
+                motion = torch.diff(ranges, dim=1, prepend=ranges[:, :1])
+                rings = torch.cat([rings, LIDAR_MOTION_SCALE * motion.unsqueeze(-2)], dim=-2)
+            tok = self.lidar_emb(rings if rings.shape[-2] > 1 else lidar)
             if self.obs_emb is not None:
-                tok = tok + self.obs_emb(obs[..., : -self.n_rays])
+                tok = tok + self.obs_emb(obs[..., : -self.n_lidar])
         else:
             tok = self.obs_emb(obs)
         tok = tok + self.cond_pos_emb[:, 1:]
