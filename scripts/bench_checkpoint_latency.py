@@ -13,19 +13,18 @@ import argparse
 import statistics
 import time
 
-import gymnasium as gym
 import torch
 
-import kdp_lerobot  # noqa: F401
 from kdp_lerobot import spec
-from kdp_lerobot.evaluation.benchmark import PolicyActor
+from kdp_lerobot.evaluation.benchmark import PolicyActor, make_env
 from kdp_lerobot.expert import RuleExpert
 
 
-def observations(n_per_scenario: int) -> list[dict]:
+def observations(n_per_scenario: int, actor) -> list[dict]:
+    """Observations along expert drives, from envs with the LiDAR the actor's policy was trained on."""
     out, expert = [], RuleExpert()
     for sc in spec.SCENARIOS:
-        env = gym.make(f"kdp_lerobot/{sc}-v0")
+        env = make_env(spec.env_id(sc), actor)
         obs, _ = env.reset(seed=123)
         for i in range(n_per_scenario * 5):
             obs, _, term, trunc, _ = env.step(expert.act(env))
@@ -43,10 +42,11 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=30)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    obs = observations(args.repeats // 3 + 1)
+    obs = None
     rows = ["| sampler | ms per decision (median) | p90 |", "|---|---|---|"]
     for sched, steps in (("DDPM", 100), ("DDIM", 10)):
         actor = PolicyActor(args.policy, "cpu", {"noise_scheduler_type": sched, "num_inference_steps": steps})
+        obs = obs or observations(args.repeats // 3 + 1, actor)
         times = []
         for i in range(args.repeats + 3):
             actor.reset()  # n_action_steps = 1: every call denoises

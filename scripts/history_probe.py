@@ -20,12 +20,10 @@ from __future__ import annotations
 import argparse
 import statistics
 
-import gymnasium as gym
 import numpy as np
 
-import kdp_lerobot  # noqa: F401  (registers the envs)
 from kdp_lerobot import spec
-from kdp_lerobot.evaluation.benchmark import load_policy_actor
+from kdp_lerobot.evaluation.benchmark import load_policy_actor, make_env
 
 ACCEL_HISTORY = (8, 10, 12)  # observation.state: action_t-1/2/3.accel (docs/environment.md)
 SPEED_SCALE = 22.22  # observation.state[0] = speed / 22.22 m/s
@@ -55,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stalled", type=int, default=20, help="decisions below 0.5 m/s before the probe")
     args = p.parse_args(argv)
     actor = load_policy_actor(args.policy, noise_scheduler="DDIM", num_inference_steps=10, require_type="kdp")
-    env = gym.make(spec.env_id(args.scenario))
+    env = make_env(spec.env_id(args.scenario), actor)
     rows = []
     print("| seed | decision | mean accel command: real history | history +0.5 | history -0.5 |")
     print("|---|---|---|---|---|")
