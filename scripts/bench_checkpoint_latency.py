@@ -20,8 +20,9 @@ from kdp_lerobot.evaluation.benchmark import PolicyActor, make_env
 from kdp_lerobot.expert import RuleExpert
 
 
-def observations(n_per_scenario: int, actor) -> list[dict]:
-    """Observations along expert drives, from envs with the LiDAR the actor's policy was trained on."""
+def observations(n_per_scenario: int, actor=None) -> list[dict]:
+    """Observations along expert drives, from envs with the LiDAR the actor's policy was trained on
+    (the plain LiDAR without an actor)."""
     out, expert = [], RuleExpert()
     for sc in spec.SCENARIOS:
         env = make_env(spec.env_id(sc), actor)

@@ -55,7 +55,7 @@ def real_observations(actor: PolicyActor, n: int) -> torch.Tensor:
     spec.loader.exec_module(mod)
     import numpy as np
 
-    raw = mod.observations(n)[:n]  # n per scenario: more than enough
+    raw = mod.observations(n, actor)[:n]  # n per scenario: more than enough
     batch = {
         "observation.state": torch.from_numpy(np.stack([o["agent_pos"] for o in raw])),
         "observation.environment_state": torch.from_numpy(np.stack([o["environment_state"] for o in raw])),
