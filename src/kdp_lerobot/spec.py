@@ -76,7 +76,12 @@ def ego_speed(state):
     which store it as speed / MAX_SPEED."""
     return state[..., STATE_NAMES.index("speed")] * MAX_SPEED
 
-LIDAR_NAMES: list[str] = [f"lidar_{i * 360.0 / LIDAR_RAYS:g}deg" for i in range(LIDAR_RAYS)]
+def _ray_names(prefix: str) -> list[str]:
+    """One name per LiDAR ray, by its bearing: ``<prefix>_0deg``, ``<prefix>_1.5deg``, ..."""
+    return [f"{prefix}_{i * 360.0 / LIDAR_RAYS:g}deg" for i in range(LIDAR_RAYS)]
+
+
+LIDAR_NAMES: list[str] = _ray_names("lidar")
 LIDAR_DOC = (
     f"{LIDAR_RAYS} rays over 360 deg in the ego frame: ray i points at angle i * 1.5 deg measured "
     "counter-clockwise from the ego's heading (ray 0 straight ahead, ray 60 to the left, ray 120 "
@@ -85,7 +90,7 @@ LIDAR_DOC = (
 )
 
 #: The env option ``lidar_doppler=True`` appends one more value per ray to ``environment_state``.
-LIDAR_DOPPLER_NAMES: list[str] = [f"doppler_{i * 360.0 / LIDAR_RAYS:g}deg" for i in range(LIDAR_RAYS)]
+LIDAR_DOPPLER_NAMES: list[str] = _ray_names("doppler")
 LIDAR_DOPPLER_DOC = (
     f"Only with the env option `lidar_doppler=True`: {LIDAR_RAYS} more values, value {LIDAR_RAYS} + i = the "
     "ground-relative radial speed of the car ray i hits (its velocity along the ray, as an ego-motion-compensated "

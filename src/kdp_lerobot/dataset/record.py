@@ -471,7 +471,7 @@ def _load_driver(policy, beta, noise, seed, episodes, noise_scheduler, num_infer
     """DAgger mode's checks and the policy actor, all before anything is recorded; returns
     (actor, the round's metadata for the card)."""
     from kdp_lerobot.evaluation.benchmark import load_policy_actor
-    from kdp_lerobot.evaluation.checkpoint import check_pretrained_model, env_options_of
+    from kdp_lerobot.evaluation.checkpoint import check_pretrained_model
     from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
 
     if not 0.0 <= beta <= 1.0:
@@ -484,15 +484,15 @@ def _load_driver(policy, beta, noise, seed, episodes, noise_scheduler, num_infer
                          f"outside 0..{EVAL_SEED_BASE - 1} (seeds from {EVAL_SEED_BASE} are held out for "
                          "evaluation, kdp-benchmark)")
     config = check_pretrained_model(policy)
-    if env_options_of(config).get("lidar_doppler", False) and not lidar_doppler:
-        # (the other way round works: a policy of the plain LiDAR reads a Doppler env's ranges)
-        raise ValueError(f"{policy} was trained with the Doppler LiDAR; record its DAgger round with --lidar-doppler")
     sampler = None
     if "noise_scheduler_type" in config:
         noise_scheduler = noise_scheduler or "DDIM"
         num_inference_steps = num_inference_steps or 10
         sampler = f"{noise_scheduler}, {num_inference_steps} steps"
     actor = load_policy_actor(os.fspath(policy), device, noise_scheduler, num_inference_steps)
+    if actor.env_config.get("lidar_doppler", False) and not lidar_doppler:
+        # (the other way round works: a policy of the plain LiDAR reads a Doppler env's ranges)
+        raise ValueError(f"{policy} was trained with the Doppler LiDAR; record its DAgger round with --lidar-doppler")
     meta = {"policy": os.fspath(policy), "policy_type": config.get("type"), "beta": beta,
             "sampler": sampler or "none (no diffusion sampler)",
             "seeds": f"{seed}..{seed + episodes - 1} per scenario"}

@@ -24,13 +24,6 @@ def _shape(feature: dict) -> tuple[int, ...]:
     return tuple(int(d) for d in feature.get("shape", ()))
 
 
-def env_options_of(config: dict) -> dict:
-    """The env config (``gym.make(..., config=...)``) whose observations a checkpoint's ``config.json``
-    (as :func:`check_pretrained_model` returns it) takes: ``{"lidar_doppler": True}`` for one trained
-    on the Doppler LiDAR, ``{}`` otherwise (``spec.env_options``)."""
-    return spec.env_options({k: _shape(f) for k, f in (config.get("input_features") or {}).items()})
-
-
 def check_pretrained_model(path: str | Path, require_type: str | None = None) -> dict:
     """The checkpoint's parsed ``config.json``, or :class:`CheckpointError` naming what is wrong:
     a missing folder or file, an unreadable config, an unknown or unexpected policy type, or
