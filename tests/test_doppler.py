@@ -115,6 +115,41 @@ def test_lerobot_env_config_option():
         cls(task="Roundabout-v0", lidar_doppler="yes")
 
 
+def test_doppler_checkpoint_in_a_plain_env_names_the_flag(doppler_run, tmp_path):
+    """The saved preprocessor checks the observation sizes: lerobot-eval of a Doppler checkpoint
+    without --env.lidar_doppler=true stops at the first step with the flag to pass, instead of
+    LeRobot's normalizer's tensor size mismatch."""
+    import subprocess
+
+    import torch
+    from clitools import cli_environment, console_script
+    from lerobot.policies.factory import make_pre_post_processors
+    from kdp_lerobot.policy.processor_kdp import ObservationSizeCheckStep
+
+    ckpt = doppler_run / "run" / "checkpoints" / "last" / "pretrained_model"
+    saved = json.loads((ckpt / "policy_preprocessor.json").read_text())
+    assert any(step.get("class", "").endswith(".ObservationSizeCheckStep") for step in saved["steps"])
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config = PreTrainedConfig.from_pretrained(str(ckpt))
+    pre, _ = make_pre_post_processors(config, pretrained_path=str(ckpt))
+    [check] = [step for step in pre.steps if isinstance(step, ObservationSizeCheckStep)]
+    assert check.sizes == {"observation.state": spec.STATE_DIM, "observation.environment_state": 2 * spec.LIDAR_RAYS}
+    fits = {"observation.state": torch.zeros(spec.STATE_DIM), "observation.environment_state": torch.zeros(480)}
+    assert pre(fits)["observation.environment_state"].shape == (1, 2 * spec.LIDAR_RAYS)
+    with pytest.raises(ValueError, match=r"240 values per step, but this checkpoint was trained on 480: "
+                                         r"run lerobot-eval with --env\.lidar_doppler=true"):
+        pre({**fits, "observation.environment_state": torch.zeros(spec.LIDAR_RAYS)})
+
+    proc = subprocess.run([str(console_script("lerobot-eval")), f"--policy.path={ckpt}", "--env.type=kdp_driving",
+                           "--env.task=Roundabout-v0", "--env.episode_length=3", "--eval.n_episodes=2",
+                           "--eval.batch_size=2", "--policy.device=cpu", f"--output_dir={tmp_path / 'eval'}"],
+                          cwd=tmp_path, env=cli_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          text=True, timeout=600)
+    assert proc.returncode != 0
+    assert "--env.lidar_doppler=true" in proc.stdout and "must match the size" not in proc.stdout, proc.stdout[-3000:]
+
+
 def test_shipped_checkpoint_keeps_the_plain_lidar():
     """A checkpoint of the plain LiDAR (240 values) loads as before and gets the plain env."""
     from kdp_lerobot.evaluation.benchmark import load_policy_actor

@@ -2,17 +2,64 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from lerobot.configs import PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
+    ObservationProcessorStep,
     PolicyAction,
     PolicyProcessorPipeline,
     make_default_policy_processor_steps,
     make_policy_processor_pipelines,
 )
 
+from .. import spec
 from .configuration_kdp import KDPConfig
+
+
+def size_mismatch_message(key: str, got: int, want: int) -> str:
+    """Why an observation of ``got`` values does not fit a checkpoint trained on ``want``, and, where
+    an env option makes the difference, the flag that does."""
+    text = f"{key} has {got} values per step, but this checkpoint was trained on {want}"
+    wanted = spec.env_options({key: (want,)})
+    given = spec.env_options({key: (got,)})
+    options = {name: bool(wanted.get(name)) for name in sorted(set(wanted) | set(given))
+               if bool(wanted.get(name)) != bool(given.get(name))}
+    if options:
+        flags = " ".join(f"--env.{name}={str(value).lower()}" for name, value in options.items())
+        text += f": run lerobot-eval with {flags} (in Python: gym.make(..., config={options}))"
+    return text
+
+
+@dataclass
+class ObservationSizeCheckStep(ObservationProcessorStep):
+    """Stops with an error that names the observation and the env flag when an observation's size
+    differs from the checkpoint's (a Doppler-LiDAR checkpoint in an env without the Doppler LiDAR),
+    where LeRobot's normalizer would fail later with a bare tensor size mismatch.
+
+    Saved by its import path rather than a registry name, so a checkpoint's pipeline loads
+    without this module having been imported first; checkpoints saved without it load unchanged.
+    """
+
+    sizes: dict[str, int] = field(default_factory=dict)
+    """Each checked observation key and its last dimension in training."""
+
+    def observation(self, observation):
+        for key, want in self.sizes.items():
+            value = observation.get(key)
+            if value is not None and value.shape[-1] != want:
+                raise ValueError(size_mismatch_message(key, int(value.shape[-1]), want))
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {"sizes": dict(self.sizes)}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
 
 
 def make_kdp_pre_post_processors(
@@ -24,7 +71,8 @@ def make_kdp_pre_post_processors(
 ]:
     """LeRobot's canonical steps, in the diffusion policy's order.
 
-    Pre-processing: rename observations (identity by default) -> add a batch dimension -> move to
+    Pre-processing: rename observations (identity by default) -> add a batch dimension -> check the
+    observations' sizes against the training data (:class:`ObservationSizeCheckStep`) -> move to
     ``config.device`` -> normalize inputs and the action with ``config.normalization_mapping`` (STATE
     and ENV min-max to [-1, 1], ACTION min-max to [-1, 1]). Complementary keys such as ``task_index``
     and ``action_is_pad`` pass through untouched, which is how the knowledge category reaches
@@ -37,7 +85,8 @@ def make_kdp_pre_post_processors(
         dataset_stats: per-feature statistics (``min``/``max``, ``mean``/``std``) for normalization.
     """
     steps = make_default_policy_processor_steps(config, dataset_stats)
+    check = ObservationSizeCheckStep(sizes={key: int(ft.shape[-1]) for key, ft in config.input_features.items()})
     return make_policy_processor_pipelines(
-        input_steps=[steps.rename_observations, steps.add_batch_dim, steps.to_device, steps.normalize],
+        input_steps=[steps.rename_observations, steps.add_batch_dim, check, steps.to_device, steps.normalize],
         output_steps=[steps.unnormalize, steps.to_cpu],
     )
