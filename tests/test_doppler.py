@@ -150,6 +150,38 @@ def test_doppler_checkpoint_in_a_plain_env_names_the_flag(doppler_run, tmp_path)
     assert "--env.lidar_doppler=true" in proc.stdout and "must match the size" not in proc.stdout, proc.stdout[-3000:]
 
 
+def test_add_size_check_upgrades_an_older_checkpoint_in_place(tmp_path):
+    """scripts/add_size_check.py: a checkpoint saved without the check gets it, with the same
+    normalizer statistics under the step's new index; a second run changes nothing."""
+    import importlib.util
+    import shutil
+
+    import torch
+    from lerobot.processor import PolicyProcessorPipeline
+    from safetensors.torch import load_file
+
+    from kdp_lerobot.policy.processor_kdp import add_size_check
+
+    ckpt = tmp_path / "old"
+    shutil.copytree(SHIPPED.parent / "kdp_small_r1x", ckpt)
+    [old_stats] = ckpt.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")
+    before = load_file(old_stats)
+    assert "ObservationSizeCheckStep" not in (ckpt / "policy_preprocessor.json").read_text()
+    spec_ = importlib.util.spec_from_file_location("add_size_check", SHIPPED.parents[1] / "scripts" / "add_size_check.py")
+    script = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(script)
+    assert script.main([str(ckpt)]) == 0
+    [new_stats] = ckpt.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")
+    assert new_stats.name != old_stats.name and not old_stats.exists() and not list(ckpt.glob(".tmp-*"))
+    after = load_file(new_stats)
+    assert before.keys() == after.keys() and all(torch.equal(before[k], after[k]) for k in before)
+    pre = PolicyProcessorPipeline.from_pretrained(ckpt, config_filename="policy_preprocessor.json")
+    with pytest.raises(ValueError, match="trained on 240: run lerobot-eval with --env.lidar_doppler=false"):
+        pre({"observation.state": torch.zeros(spec.STATE_DIM), "observation.environment_state": torch.zeros(480)})
+    text = (ckpt / "policy_preprocessor.json").read_text()
+    assert add_size_check(ckpt) is False and (ckpt / "policy_preprocessor.json").read_text() == text
+
+
 def test_shipped_checkpoint_keeps_the_plain_lidar():
     """A checkpoint of the plain LiDAR (240 values) loads as before and gets the plain env."""
     from kdp_lerobot.evaluation.benchmark import load_policy_actor

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -90,3 +91,34 @@ def make_kdp_pre_post_processors(
         input_steps=[steps.rename_observations, steps.add_batch_dim, check, steps.to_device, steps.normalize],
         output_steps=[steps.unnormalize, steps.to_cpu],
     )
+
+
+def add_size_check(pretrained_model: str | Path) -> bool:
+    """Give a checkpoint saved before :class:`ObservationSizeCheckStep` existed that step, in place:
+    its ``policy_preprocessor.json`` and the normalizer's statistics are written again (the same
+    statistics, under the step's new index) with the check after the batch dimension. Returns False,
+    changing nothing, where the pipeline already has it. The new files are written beside the old
+    ones first and the old ones removed only after, so a failure leaves the checkpoint as it was."""
+    import shutil
+    import tempfile
+
+    from lerobot.processor import AddBatchDimensionProcessorStep
+
+    folder = Path(pretrained_model)
+    config = KDPConfig.from_pretrained(str(folder))
+    name = "policy_preprocessor"
+    pre = PolicyProcessorPipeline.from_pretrained(folder, config_filename=f"{name}.json")
+    if any(isinstance(step, ObservationSizeCheckStep) for step in pre.steps):
+        return False
+    [at] = [i for i, step in enumerate(pre.steps) if isinstance(step, AddBatchDimensionProcessorStep)]
+    sizes = {key: int(ft.shape[-1]) for key, ft in config.input_features.items()}
+    pre.steps.insert(at + 1, ObservationSizeCheckStep(sizes=sizes))
+    old = sorted(folder.glob(f"{name}.json")) + sorted(folder.glob(f"{name}_step_*.safetensors"))
+    with tempfile.TemporaryDirectory(dir=folder, prefix=".tmp-") as tmp:
+        pre.save_pretrained(tmp)
+        written = sorted(Path(tmp).iterdir())
+        for path in old:
+            path.unlink()
+        for path in written:
+            shutil.move(str(path), folder / path.name)
+    return True
