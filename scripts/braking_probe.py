@@ -4,7 +4,8 @@
     .venv/bin/python scripts/braking_probe.py --dataset-root outputs/data_smooth_r2x
 
 With ``--policy``: the checkpoint drives one held-out episode exactly as ``kdp-benchmark`` would (its
-own settings, the sampler seeded with the episode seed, DDIM-10 by default), and at every decision
+own settings or ``--temporal-ensemble-coeff``, the sampler seeded with the episode seed, DDIM-10 by
+default), and at every decision
 the rule expert (smooth style, the labeler of the training data) says what it would do in that
 state, as DAgger would label it. Each printed row: the step, the ego's route position and speed,
 the leader the expert follows (``SceneView.leader()``: the nearest car on the ego's path within
@@ -37,7 +38,8 @@ def trace(args) -> None:
     from kdp_lerobot.evaluation.benchmark import ExpertActor, load_policy_actor, make_env
 
     torch.set_num_threads(args.threads)
-    actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps)
+    actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps,
+                              temporal_ensemble_coeff=args.temporal_ensemble_coeff)
     expert = ExpertActor("smooth")
     env = make_env(spec.env_id(args.scenario), actor)
     actor.reset([args.seed])
@@ -98,6 +100,8 @@ def label_stats(root: str, standing_speed: float = 0.5) -> None:
 
 
 def main() -> None:
+    from kdp_lerobot.evaluation.benchmark import ensemble_coeff_arg
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=spec.HelpFormatter)
     p.add_argument("--policy", help="a pretrained_model directory: trace one episode")
     p.add_argument("--scenario", type=spec.scenario_name, default="Intersection")
@@ -106,6 +110,8 @@ def main() -> None:
     p.add_argument("--every", type=int, default=3, help="print every n-th decision")
     p.add_argument("--noise-scheduler", default="DDIM")
     p.add_argument("--num-inference-steps", type=int, default=10)
+    p.add_argument("--temporal-ensemble-coeff", type=ensemble_coeff_arg, default=None, metavar="COEFF|off",
+                   help="as in kdp-benchmark (default: the checkpoint's)")
     p.add_argument("--threads", type=spec.threads_arg, default=1)
     p.add_argument("--dataset-root", help="a LeRobot dataset root: the share of hard-braking labels")
     p.add_argument("--standing-speed", type=float, default=0.5,
