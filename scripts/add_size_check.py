@@ -11,6 +11,7 @@ statistics are unchanged; a checkpoint that has the step already is left as it i
 from __future__ import annotations
 
 import argparse
+import sys
 
 from kdp_lerobot.policy.processor_kdp import add_size_check
 
@@ -20,7 +21,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("pretrained_model", nargs="+", help="pretrained_model folders (config.json, policy_preprocessor.json)")
     args = parser.parse_args(argv)
     for folder in args.pretrained_model:
-        print(f"{folder}: {'size check added' if add_size_check(folder) else 'has the size check already'}")
+        try:
+            added = add_size_check(folder)
+        except FileNotFoundError as err:
+            print(f"add_size_check.py: error: {err}", file=sys.stderr)
+            return 2
+        print(f"{folder}: {'size check added' if added else 'has the size check already'}")
     return 0
 
 

@@ -180,6 +180,8 @@ def test_add_size_check_upgrades_an_older_checkpoint_in_place(tmp_path):
         pre({"observation.state": torch.zeros(spec.STATE_DIM), "observation.environment_state": torch.zeros(480)})
     text = (ckpt / "policy_preprocessor.json").read_text()
     assert add_size_check(ckpt) is False and (ckpt / "policy_preprocessor.json").read_text() == text
+    assert script.main([str(tmp_path / "missing")]) == 2  # named, and nothing written
+    assert not (tmp_path / "missing").exists()
 
 
 def test_shipped_checkpoint_keeps_the_plain_lidar():

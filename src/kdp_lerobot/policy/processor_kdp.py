@@ -86,39 +86,46 @@ def make_kdp_pre_post_processors(
         dataset_stats: per-feature statistics (``min``/``max``, ``mean``/``std``) for normalization.
     """
     steps = make_default_policy_processor_steps(config, dataset_stats)
-    check = ObservationSizeCheckStep(sizes={key: int(ft.shape[-1]) for key, ft in config.input_features.items()})
+    check = _size_check(config)
     return make_policy_processor_pipelines(
         input_steps=[steps.rename_observations, steps.add_batch_dim, check, steps.to_device, steps.normalize],
         output_steps=[steps.unnormalize, steps.to_cpu],
     )
 
 
+def _size_check(config: KDPConfig) -> ObservationSizeCheckStep:
+    return ObservationSizeCheckStep(sizes={key: int(ft.shape[-1]) for key, ft in config.input_features.items()})
+
+
 def add_size_check(pretrained_model: str | Path) -> bool:
     """Give a checkpoint saved before :class:`ObservationSizeCheckStep` existed that step, in place:
     its ``policy_preprocessor.json`` and the normalizer's statistics are written again (the same
     statistics, under the step's new index) with the check after the batch dimension. Returns False,
-    changing nothing, where the pipeline already has it. The new files are written beside the old
-    ones first and the old ones removed only after, so a failure leaves the checkpoint as it was."""
-    import shutil
+    changing nothing, where the pipeline already has it. The new statistics file is put in place
+    first, then the JSON that names it replaces the old one in one rename, and only then is the old
+    statistics file removed, so the checkpoint loads at every moment."""
+    import os
     import tempfile
 
     from lerobot.processor import AddBatchDimensionProcessorStep
 
     folder = Path(pretrained_model)
-    config = KDPConfig.from_pretrained(str(folder))
     name = "policy_preprocessor"
+    if not (folder / f"{name}.json").is_file() or not (folder / "config.json").is_file():
+        raise FileNotFoundError(f"{folder}: not a pretrained_model folder (config.json and {name}.json)")
+    config = KDPConfig.from_pretrained(str(folder))
     pre = PolicyProcessorPipeline.from_pretrained(folder, config_filename=f"{name}.json")
     if any(isinstance(step, ObservationSizeCheckStep) for step in pre.steps):
         return False
     [at] = [i for i, step in enumerate(pre.steps) if isinstance(step, AddBatchDimensionProcessorStep)]
-    sizes = {key: int(ft.shape[-1]) for key, ft in config.input_features.items()}
-    pre.steps.insert(at + 1, ObservationSizeCheckStep(sizes=sizes))
-    old = sorted(folder.glob(f"{name}.json")) + sorted(folder.glob(f"{name}_step_*.safetensors"))
+    pre.steps.insert(at + 1, _size_check(config))
+    old = set(folder.glob(f"{name}_step_*.safetensors"))
     with tempfile.TemporaryDirectory(dir=folder, prefix=".tmp-") as tmp:
         pre.save_pretrained(tmp)
-        written = sorted(Path(tmp).iterdir())
-        for path in old:
-            path.unlink()
+        written = sorted(Path(tmp).glob(f"{name}_step_*.safetensors"))
         for path in written:
-            shutil.move(str(path), folder / path.name)
+            os.replace(path, folder / path.name)
+        os.replace(Path(tmp) / f"{name}.json", folder / f"{name}.json")
+    for path in old - {folder / p.name for p in written}:
+        path.unlink()
     return True
