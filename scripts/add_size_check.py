@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from kdp_lerobot.evaluation.checkpoint import CheckpointError
 from kdp_lerobot.policy.processor_kdp import add_size_check
 
 
@@ -23,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     for folder in args.pretrained_model:
         try:
             added = add_size_check(folder)
-        except FileNotFoundError as err:
+        except CheckpointError as err:
             print(f"add_size_check.py: error: {err}", file=sys.stderr)
             return 2
         print(f"{folder}: {'size check added' if added else 'has the size check already'}")

@@ -123,14 +123,14 @@ def test_doppler_checkpoint_in_a_plain_env_names_the_flag(doppler_run, tmp_path)
 
     import torch
     from clitools import cli_environment, console_script
+    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
+
     from kdp_lerobot.policy.processor_kdp import ObservationSizeCheckStep
 
     ckpt = doppler_run / "run" / "checkpoints" / "last" / "pretrained_model"
     saved = json.loads((ckpt / "policy_preprocessor.json").read_text())
     assert any(step.get("class", "").endswith(".ObservationSizeCheckStep") for step in saved["steps"])
-    from lerobot.configs.policies import PreTrainedConfig
-
     config = PreTrainedConfig.from_pretrained(str(ckpt))
     pre, _ = make_pre_post_processors(config, pretrained_path=str(ckpt))
     [check] = [step for step in pre.steps if isinstance(step, ObservationSizeCheckStep)]

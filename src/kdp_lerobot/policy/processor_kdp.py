@@ -101,7 +101,8 @@ def add_size_check(pretrained_model: str | Path) -> bool:
     """Give a checkpoint saved before :class:`ObservationSizeCheckStep` existed that step, in place:
     its ``policy_preprocessor.json`` and the normalizer's statistics are written again (the same
     statistics, under the step's new index) with the check after the batch dimension. Returns False,
-    changing nothing, where the pipeline already has it. The new statistics file is put in place
+    changing nothing, where the pipeline already has it; :class:`CheckpointError` for a folder that
+    is not a kdp pretrained_model. The new statistics file is put in place
     first, then the JSON that names it replaces the old one in one rename, and only then is the old
     statistics file removed, so the checkpoint loads at every moment."""
     import os
@@ -109,10 +110,11 @@ def add_size_check(pretrained_model: str | Path) -> bool:
 
     from lerobot.processor import AddBatchDimensionProcessorStep
 
+    from ..evaluation.checkpoint import check_pretrained_model
+
     folder = Path(pretrained_model)
     name = "policy_preprocessor"
-    if not (folder / f"{name}.json").is_file() or not (folder / "config.json").is_file():
-        raise FileNotFoundError(f"{folder}: not a pretrained_model folder (config.json and {name}.json)")
+    check_pretrained_model(folder, require_type="kdp")  # CheckpointError naming what is wrong
     config = KDPConfig.from_pretrained(str(folder))
     pre = PolicyProcessorPipeline.from_pretrained(folder, config_filename=f"{name}.json")
     if any(isinstance(step, ObservationSizeCheckStep) for step in pre.steps):
