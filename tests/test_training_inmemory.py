@@ -488,3 +488,30 @@ def test_keyframe_flags_are_recorded_resumed_and_multiply_with_the_brake_weight(
         assert main(["--dataset-root", str(SAMPLE), "--output-dir", str(tmp_path / "bad"), *flags,
                      "--no-progress"]) == 2
         assert message in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_resume_keeps_the_save_cadence_and_thread_count_of_the_run(tmp_path, monkeypatch, one_thread):
+    """A resumed run left without --save-freq/--threads goes on as it began: it checkpoints as often,
+    and with the thread count it ran with, not torch's default (which oversubscribes parallel runs)."""
+    import json
+
+    from kdp_lerobot.training import inmemory
+
+    run = tmp_path / "cut"
+    real = inmemory.save_training_state
+
+    def interrupted_at_2(folder, step, *args):
+        real(folder, step, *args)
+        if step == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(inmemory, "save_training_state", interrupted_at_2)
+    assert _tiny(run, "--save-freq", "1", "--threads", "1", steps=5) == 130
+    monkeypatch.setattr(inmemory, "save_training_state", real)
+    torch.set_num_threads(2)  # a fresh process: torch's own default
+    assert main(["--resume", "--output-dir", str(run), "--no-progress"]) == 0
+    assert torch.get_num_threads() == 1
+    ckpts = run / "checkpoints"
+    assert sorted(p.name for p in ckpts.glob("0*")) == [f"{s:06d}" for s in range(1, 6)]  # every step, as begun
+    record = json.loads((ckpts / "last" / "pretrained_model" / "kdp_train.json").read_text())
+    assert (record["save_freq"], record["log_freq"], record["torch_threads"]) == (1, 1, 1)

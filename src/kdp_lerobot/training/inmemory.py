@@ -30,7 +30,8 @@ Options beyond ``lerobot-train``'s data path:
   ``pretrained_model`` then holds the EMA weights; the raw weights go to ``training_state/``.
 - ``--resume --output-dir DIR``: continue from ``DIR/checkpoints/last``. Arguments left out are
   taken from the saved ``kdp_train.json``; those given must equal it (dataset, policy type,
-  overrides, steps, batch size, seed, stratify, EMA decay, init, brake weighting, keyframe weighting, history noise). The run is then the same as
+  overrides, steps, batch size, seed, stratify, EMA decay, init, brake weighting, keyframe weighting, history noise);
+  ``--save-freq``, ``--log-freq`` and ``--threads`` may change and, left out, are the saved run's. The run is then the same as
   an uninterrupted one (same batches, same noise, same weights). ``train_log.jsonl`` is appended
   to, after dropping entries past the checkpoint's step.
 - ``--brake-weight W`` (1 = off, the default): frames whose recorded action brakes harder than
@@ -487,7 +488,7 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
               "ema_decay": float(ema_decay), "init_from": init_from, "brake_weight": float(brake_weight),
               "brake_threshold": float(brake_threshold), "brake_min_speed": float(brake_min_speed),
               "history_noise": float(history_noise), "keyframe_weight": float(keyframe_weight),
-              "keyframe_threshold": float(keyframe_threshold)}
+              "keyframe_threshold": float(keyframe_threshold), "save_freq": save_freq, "log_freq": log_freq}
     if resume:
         saved, resume_dir = saved_record(out)
         _check_same_run(saved, record)
@@ -646,9 +647,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=keep, help="default: 10000")
     p.add_argument("--batch-size", type=int, default=keep, help="default: 64")
     p.add_argument("--seed", type=int, default=keep, help="default: 0")
-    p.add_argument("--save-freq", type=int, default=None, help="also checkpoint every N steps")
-    p.add_argument("--log-freq", type=int, default=100)
-    p.add_argument("--threads", type=spec.threads_arg, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--save-freq", type=int, default=None,
+                   help="also checkpoint every N steps (with --resume: the saved run's, unless given)")
+    p.add_argument("--log-freq", type=int, default=None, help="default: 100 (with --resume: the saved run's)")
+    p.add_argument("--threads", type=spec.threads_arg, default=None,
+                   help="torch threads (default: torch's choice; with --resume: the saved run's)")
     p.add_argument("--output-dir", required=True)
     p.add_argument("--stratify", action="store_true", default=keep,
                    help="every batch holds all tasks in equal shares (the mutual-information term is then "
@@ -681,11 +684,15 @@ def main(argv: list[str] | None = None) -> int:
                         "must equal the saved kdp_train.json")
     p.add_argument("--no-progress", action="store_true")
     args = vars(p.parse_args(argv))
-    if args["threads"] is not None:
-        torch.set_num_threads(args["threads"])
     try:
         if args["resume"]:
             saved, _ = saved_record(args["output_dir"])
+            # Not part of what the run is, but a resumed run goes on as it began: two runs resumed
+            # side by side with torch's default threads each would oversubscribe the cores several-fold,
+            # and one without its save cadence would checkpoint only at the end.
+            for key, saved_key in (("save_freq", "save_freq"), ("log_freq", "log_freq"), ("threads", "torch_threads")):
+                if args[key] is None:
+                    args[key] = saved.get(saved_key)
             saved_args = {"dataset_root": saved["dataset_root"], "repo_id": saved["repo_id"],
                           "policy": None, **{k: saved.get(k, v) for k, v in RUN_DEFAULTS.items() if k != "policy"}}
             run = {**saved_args, **args}
@@ -696,6 +703,10 @@ def main(argv: list[str] | None = None) -> int:
             run = {**RUN_DEFAULTS, **args}
             run.setdefault("repo_id", f"local/{Path(run['dataset_root']).name}")
             overrides = parse_overrides(run["policy"])
+        if args["log_freq"] is None:
+            args["log_freq"] = run["log_freq"] = 100
+        if args["threads"] is not None:
+            torch.set_num_threads(args["threads"])
         in_main_thread = threading.current_thread() is threading.main_thread()
         if in_main_thread:
             previous = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM ends the run like Ctrl-C
