@@ -10,7 +10,8 @@ the rule expert (smooth style, the labeler of the training data) says what it wo
 state, as DAgger would label it. Each printed row: the step, the ego's route position and speed,
 the leader the expert follows (``SceneView.leader()``: the nearest car on the ego's path within
 60 m, its gap bumper to bumper along the path and its speed), then the policy's and the expert's accelerator
-``a2`` (brake below 0, full brake at -1). Rows start at ``--from-s`` metres and come every
+``a2`` (brake below 0, full brake at -1); with ``--cars R`` also the cars within R m (what a
+standing leader is waiting for). Rows start at ``--from-s`` metres and come every
 ``--every`` decisions; the last row is the end of the episode. A last table averages both
 accelerators over every decision of the episode, apart for decisions with and without a leader.
 
@@ -45,8 +46,15 @@ def trace(args) -> None:
     actor.reset([args.seed])
     obs, _ = env.reset(seed=args.seed)
     print(f"{args.policy} in {args.scenario}, seed {args.seed}\n")
-    print("| step | s (m) | speed (m/s) | leader: gap (m), speed (m/s) | policy a2 | expert a2 |")
-    print("|---|---|---|---|---|---|")
+    traffic = env.unwrapped.traffic
+    if args.cars:
+        ego_route = traffic.ego.route
+        meets = ", ".join(f"route {cv.other} at s = {cv.s_self:.0f} m ({cv.kind}, priority {cv.prio_self} "
+                          f"against {cv.prio_other})" for cv in traffic.views[ego_route]) or "no other route"
+        print(f"The ego drives route {ego_route}; it meets {meets}.\n")
+    cars_col = f" cars within {args.cars:g} m: route, s (m), speed (m/s), stops in (m) |" if args.cars else ""
+    print(f"| step | s (m) | speed (m/s) | leader: gap (m), speed (m/s) | policy a2 | expert a2 |{cars_col}")
+    print("|---|---|---|---|---|---|" + ("---|" if args.cars else ""))
     step, done, row = 0, False, None
     pairs = {"no leader": [], "a leader": []}  # (policy a2, expert a2) of every decision
     while not done:
@@ -56,6 +64,8 @@ def trace(args) -> None:
         gap, v_lead = scene.leader()
         row = (f"| {step} | {scene.ego.s:.1f} | {scene.ego.speed:.2f} | "
                f"{'-' if np.isinf(gap) else f'{gap:.1f}, {v_lead:.2f}'} | {action[1]:+.2f} | {label[1]:+.2f} |")
+        if args.cars:
+            row += f" {nearby_cars(traffic, env.unwrapped.ego.pos, args.cars)} |"
         pairs["no leader" if np.isinf(gap) else "a leader"].append((action[1], label[1]))
         if scene.ego.s >= args.from_s and step % args.every == 0:
             print(row)
@@ -73,6 +83,17 @@ def trace(args) -> None:
             policy_a2, expert_a2 = np.mean(got, axis=0)
             print(f"| {name} | {len(got)} | {policy_a2:+.3f} | {expert_a2:+.3f} |")
     env.close()
+
+
+def nearby_cars(traffic, ego_pos, radius: float) -> str:
+    """The background cars within ``radius`` of the ego: route, position along it, speed, and where
+    the traffic rules make it stop (``Traffic.yield_distance``; "-" when it may go)."""
+    out = []
+    for car in traffic.cars:
+        if np.hypot(*(car.pos - ego_pos)) <= radius:
+            stop = traffic.yield_distance(car.route, car.s, car.v, car.ticket, car.params.politeness)
+            out.append(f"{car.route}, {car.s:.0f}, {car.v:.1f}, {'-' if np.isinf(stop) else f'{stop:.1f}'}")
+    return "; ".join(out) or "-"
 
 
 def label_stats(root: str, standing_speed: float = 0.5) -> None:
@@ -113,6 +134,9 @@ def main() -> None:
     p.add_argument("--temporal-ensemble-coeff", type=ensemble_coeff_arg, default=None, metavar="COEFF|off",
                    help="as in kdp-benchmark (default: the checkpoint's)")
     p.add_argument("--threads", type=spec.threads_arg, default=1)
+    p.add_argument("--cars", type=float, default=0.0, metavar="R",
+                   help="also list the background cars within R m of the ego in every row (route, route "
+                        "position, speed, where the yield rules stop it), after the conflicts of the ego's route")
     p.add_argument("--dataset-root", help="a LeRobot dataset root: the share of hard-braking labels")
     p.add_argument("--standing-speed", type=float, default=0.5,
                    help="with --dataset-root: a hard brake below this speed (m/s) holds a standing ego")
