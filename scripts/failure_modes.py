@@ -15,7 +15,8 @@ of the car that was hit, in the ego's frame at the moment of the crash:
   merge into the ring or onto the main road);
 * crossing: any other relative heading (a conflict with crossing or oncoming traffic);
 
-and every failure also records the ego's speed, route position and braking at the end. Every
+and every failure also records the ego's speed, route position and braking at the end, and the
+name of its route (``ego_route``, e.g. ``arm0_exit3``: the Roundabout's third exit). Every
 episode's sampler generator is seeded with its seed, as in kdp-benchmark, so on the same CPU and
 thread count these are the benchmark's own episodes (the same failures; docs/results.md checks it
 for the shipped checkpoint) and the table is a breakdown of its failures. The policy runs with its
@@ -101,6 +102,8 @@ def main() -> None:
                     else:
                         rec = {"kind": "off road" if result.out_of_road else "time limit",
                                "ego_speed": round(float(scene.ego.speed), 2), "ego_s": round(float(scene.ego.s), 1)}
+                    base = env.unwrapped  # which way the ego was going (e.g. a Roundabout exit), for grouping
+                    rec["ego_route"] = base.routes[base.ego.route].name
                     records.append({"scenario": scenario, "seed": result.seed, **rec})
                     tqdm.write(json.dumps(records[-1]))
                 bar.update(len(seeds))
