@@ -703,8 +703,8 @@ def main(argv: list[str] | None = None) -> int:
             run = {**RUN_DEFAULTS, **args}
             run.setdefault("repo_id", f"local/{Path(run['dataset_root']).name}")
             overrides = parse_overrides(run["policy"])
-        if args["log_freq"] is None:
-            args["log_freq"] = run["log_freq"] = 100
+        if run["log_freq"] is None:  # neither given nor saved
+            run["log_freq"] = 100
         if args["threads"] is not None:
             torch.set_num_threads(args["threads"])
         in_main_thread = threading.current_thread() is threading.main_thread()
