@@ -515,3 +515,57 @@ def test_resume_keeps_the_save_cadence_and_thread_count_of_the_run(tmp_path, mon
     assert sorted(p.name for p in ckpts.glob("0*")) == [f"{s:06d}" for s in range(1, 6)]  # every step, as begun
     record = json.loads((ckpts / "last" / "pretrained_model" / "kdp_train.json").read_text())
     assert (record["save_freq"], record["log_freq"], record["torch_threads"]) == (1, 1, 1)
+
+
+def test_hold_brake_sets_the_labels_of_a_standing_ego_that_does_not_accelerate_to_full_brake():
+    from kdp_lerobot import spec
+    from kdp_lerobot.training.inmemory import hold_brake_labels
+
+    _, cols = load_columns(REPO, SAMPLE)
+    action, state = cols["action"], cols["observation.state"]
+    speed = spec.ego_speed(state)
+    a2 = action[:, 1]
+    hold = (speed < 0.5) & (a2 <= 0) & (a2 > -1)
+    assert hold.any() and ((speed < 0.5) & (a2 > 0)).any(), "the sample data stands both holding and starting"
+    out, n = hold_brake_labels(action, state, 0.5)
+    assert n == int(hold.sum())
+    assert bool((out[hold, 1] == -1.0).all())
+    assert torch.equal(out[~hold], action[~hold]) and torch.equal(out[:, 0], action[:, 0]), \
+        "steering and every other frame keep their recorded labels"
+    assert not torch.equal(out, action) and bool((action[hold, 1] > -1).all()), "the input is not modified"
+    for bad in (0.0, -0.5, spec.MAX_SPEED):
+        with pytest.raises(ValueError, match="--hold-brake must lie"):
+            hold_brake_labels(action, state, bad)
+
+
+def test_hold_brake_trains_on_the_changed_labels_and_is_recorded_and_resumed(tmp_path, capsys, one_thread):
+    import json
+
+    from kdp_lerobot.training import inmemory
+
+    def record(run):
+        return json.loads((run / "checkpoints" / "last" / "pretrained_model" / "kdp_train.json").read_text())
+
+    plain = tmp_path / "plain"
+    assert _tiny(plain, steps=1) == 0
+    assert record(plain)["hold_brake"] == 0.0 and "hold_frames" not in record(plain)
+    run = tmp_path / "run"
+    drawn = []
+    original = inmemory.WindowSampler.batch
+    inmemory.WindowSampler.batch = lambda self, *a, **k: (drawn.append(self.columns["action"]), original(self, *a, **k))[1]
+    try:
+        assert _tiny(run, "--hold-brake", "0.5", "--brake-weight", "2", "--save-freq", "1", steps=2) == 0
+    finally:
+        inmemory.WindowSampler.batch = original
+    rec = record(run)
+    assert rec["hold_brake"] == 0.5 and 0 < rec["hold_frames"] < rec["frames"]
+    _, cols = load_columns(REPO, SAMPLE)
+    expected, _ = inmemory.hold_brake_labels(cols["action"], cols["observation.state"], 0.5)
+    assert drawn and torch.equal(drawn[0], expected), "the batches are drawn from the changed labels"
+    assert rec["brake_frames"] == int((cols["action"][:, 1] < -0.5).sum()), \
+        "the brake weight is drawn by the recorded labels"
+    assert main(["--resume", "--output-dir", str(run), "--hold-brake", "0.3", "--no-progress"]) == 2
+    assert "hold_brake differs" in capsys.readouterr().err
+    assert main(["--dataset-root", str(SAMPLE), "--output-dir", str(tmp_path / "bad"), "--hold-brake", "-1",
+                 "--no-progress"]) == 2
+    assert "--hold-brake must lie" in capsys.readouterr().err and not (tmp_path / "bad").exists()

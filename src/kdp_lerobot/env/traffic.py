@@ -283,14 +283,16 @@ class Traffic:
         return out
 
     def yield_distance(self, route: int, s: float, v: float, ticket: int, politeness: float = 0.0,
-                       is_ego: bool = False, gap_time: float = YIELD_GAP_TIME) -> float:
+                       is_ego: bool = False, gap_time: float = YIELD_GAP_TIME,
+                       triggers: list | None = None) -> float:
         """Distance from the front bumper to where this agent must stop to give way (inf: go).
 
         The rules every car follows (the expert uses the same rules with a wider ``gap_time``):
         give way to the higher-priority road, to anyone committed to the conflict (too close to stop
         or already inside), and, between equal roads, to whoever took the earlier ticket. Only when
         the other would arrive before this agent is through the conflict plus ``gap_time``. An agent
-        that can no longer stop goes on.
+        that can no longer stop goes on. ``triggers``, if given, receives ``(route, s)`` of each
+        agent given way to (one per conflict; what ``scripts/yield_visibility.py`` inspects).
         """
         box = self.keep_box_clear
         if box and self.in_junction(route, s):
@@ -330,6 +332,8 @@ class Traffic:
                 if other_first and (committed_o or t_o < t_clear + gap_time):
                     # keep the junction clear: wait before the first conflict still ahead
                     best = min(best, d - 1.0, first - 1.0) if box else min(best, d - 1.0)
+                    if triggers is not None:
+                        triggers.append((cv.other, s_o))
                     break
         return best
 
@@ -341,10 +345,11 @@ class Traffic:
         gap, v_lead = self.table.leaders(np.array([e.route]), np.array([e.s]), pos, hdg, spd, np.array([n]))
         return float(gap[0]), float(v_lead[0])
 
-    def ego_stop_distance(self, gap_time: float = YIELD_GAP_TIME) -> float:
+    def ego_stop_distance(self, gap_time: float = YIELD_GAP_TIME, triggers: list | None = None) -> float:
         """:meth:`yield_distance` for the ego, with its ticket and a margin of ``gap_time``."""
         e = self.ego
-        return self.yield_distance(e.route, e.s, e.speed, self.ego_ticket, is_ego=True, gap_time=gap_time)
+        return self.yield_distance(e.route, e.s, e.speed, self.ego_ticket, is_ego=True, gap_time=gap_time,
+                                   triggers=triggers)
 
     # ----------------------------------------------------------------------------- stepping
     def step(self, dt: float, now: float, lane_change) -> None:

@@ -84,11 +84,11 @@ from kdp_lerobot import spec
 #: The kdp_train.json fields that define a run: ``--resume`` refuses to continue with other values.
 RUN_FIELDS = ("dataset_root", "repo_id", "policy_type", "overrides", "steps", "batch_size", "seed", "stratify",
               "ema_decay", "init_from", "brake_weight", "brake_threshold", "brake_min_speed", "history_noise",
-              "keyframe_weight", "keyframe_threshold")
+              "keyframe_weight", "keyframe_threshold", "hold_brake")
 #: Values of RUN_FIELDS for a kdp_train.json written before the field existed.
 LEGACY_RUN_VALUES = {"ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
                      "brake_min_speed": 0.0, "history_noise": 0.0, "keyframe_weight": 1.0,
-                     "keyframe_threshold": 0.3}
+                     "keyframe_threshold": 0.3, "hold_brake": 0.0}
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -256,6 +256,25 @@ def keyframe_weights(action: torch.Tensor, state: torch.Tensor, weight: float, t
         raise ValueError(f"--keyframe-threshold must lie in (0, 2) (a change of a2 in [-1, 1]), got {threshold}")
     change = action[:, spec.ACTION_NAMES.index("accel")] - state[:, spec.STATE_NAMES.index("action_t-1.accel")]
     return torch.where(change.abs() > threshold, torch.tensor(float(weight)), torch.tensor(1.0)).to(torch.float64)
+
+
+def hold_brake_labels(action: torch.Tensor, state: torch.Tensor, max_speed: float) -> tuple[torch.Tensor, int]:
+    """``(action', n)``: the recorded actions with the accelerator label ``a2`` set to -1 (full brake)
+    in every frame whose ego stands below ``max_speed`` m/s (its ``observation.state``) and whose
+    label does not accelerate (``a2 <= 0``); ``n`` frames changed.
+
+    Why: a car that stands at a yield line is held by the expert's IDM at its equilibrium, with labels
+    of about 0 (-0.5 to 0 in the recorded data), right beside the small positive ones with which it
+    starts or creeps. A policy whose samples scatter around such a label creeps into the conflict.
+    A standing car brakes at -1 to the same effect on its motion (the ego cannot roll back), so the
+    label that holds it can be the unambiguous one."""
+    if not 0.0 < max_speed < spec.MAX_SPEED:
+        raise ValueError(f"--hold-brake must lie in (0, {spec.MAX_SPEED:.2f}) m/s (0 = off), got {max_speed}")
+    accel = spec.ACTION_NAMES.index("accel")
+    hold = (spec.ego_speed(state) < max_speed) & (action[:, accel] <= 0.0) & (action[:, accel] > -1.0)
+    out = action.clone()
+    out[hold, accel] = -1.0
+    return out, int(hold.sum())
 
 
 def history_columns() -> list[int]:
@@ -456,7 +475,7 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
           progress: bool = True, stratify: bool = False, ema_decay: float = 0.0, init_from: str | None = None,
           resume: bool = False, brake_weight: float = 1.0, brake_threshold: float = -0.5,
           brake_min_speed: float = 0.0, history_noise: float = 0.0, keyframe_weight: float = 1.0,
-          keyframe_threshold: float = 0.3) -> Path:
+          keyframe_threshold: float = 0.3, hold_brake: float = 0.0) -> Path:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from tqdm import tqdm
@@ -481,6 +500,8 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
     if keyframe_weight == 1.0 and keyframe_threshold != 0.3:
         raise ValueError(f"--keyframe-threshold {keyframe_threshold} needs --keyframe-weight (the weight of the "
                          "keyframes it selects)")
+    if hold_brake != 0.0:  # refuse bad values before loading anything
+        hold_brake_labels(torch.zeros(1, len(spec.ACTION_NAMES)), torch.zeros(1, len(spec.STATE_NAMES)), hold_brake)
     if init_from is not None:
         init_from = str(Path(init_from).resolve())
     record = {"dataset_root": str(dataset_root), "repo_id": repo_id, "policy_type": policy_type,
@@ -488,7 +509,8 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
               "ema_decay": float(ema_decay), "init_from": init_from, "brake_weight": float(brake_weight),
               "brake_threshold": float(brake_threshold), "brake_min_speed": float(brake_min_speed),
               "history_noise": float(history_noise), "keyframe_weight": float(keyframe_weight),
-              "keyframe_threshold": float(keyframe_threshold), "save_freq": save_freq, "log_freq": log_freq}
+              "keyframe_threshold": float(keyframe_threshold), "hold_brake": float(hold_brake),
+              "save_freq": save_freq, "log_freq": log_freq}
     if resume:
         saved, resume_dir = saved_record(out)
         _check_same_run(saved, record)
@@ -543,6 +565,9 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
         weights = keyframes if weights is None else weights * keyframes
     if weights is not None:
         sampler.weight_frames(weights)
+    if hold_brake != 0.0:  # after the weights: they are drawn by the recorded labels
+        columns["action"], record["hold_frames"] = hold_brake_labels(columns["action"], columns["observation.state"],
+                                                                     hold_brake)
     if history_noise > 0:
         sampler.add_history_noise(history_noise, history_columns())
     opt_cfg = cfg.get_optimizer_preset()
@@ -627,7 +652,8 @@ def _load_training_state(folder: Path, policy, optimizer, scheduler, gen, ema) -
 #: Defaults of the arguments that define a run; with --resume, those left out come from kdp_train.json.
 RUN_DEFAULTS = {"policy_type": "kdp", "policy": [], "steps": 10000, "batch_size": 64, "seed": 0, "stratify": False,
                 "ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
-                "brake_min_speed": 0.0, "history_noise": 0.0, "keyframe_weight": 1.0, "keyframe_threshold": 0.3}
+                "brake_min_speed": 0.0, "history_noise": 0.0, "keyframe_weight": 1.0, "keyframe_threshold": 0.3,
+                "hold_brake": 0.0}
 
 
 def _interrupt(signum, frame):
@@ -679,6 +705,9 @@ def main(argv: list[str] | None = None) -> int:
                         "default: 1 (off)")
     p.add_argument("--keyframe-threshold", type=float, default=keep, metavar="D",
                    help="with --keyframe-weight: the change of a2 that makes a frame a keyframe; default: 0.3")
+    p.add_argument("--hold-brake", type=float, default=keep, metavar="V",
+                   help="train on a2 = -1 (full brake) wherever the recorded ego stands below V m/s and its label "
+                        "does not accelerate (a2 <= 0), the labels that hold a car at a yield line; default: 0 (off)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --output-dir from checkpoints/last; other run arguments, if given, "
                         "must equal the saved kdp_train.json")
@@ -717,7 +746,7 @@ def main(argv: list[str] | None = None) -> int:
                          init_from=run["init_from"], resume=run["resume"], brake_weight=run["brake_weight"],
                          brake_threshold=run["brake_threshold"], brake_min_speed=run["brake_min_speed"],
                          history_noise=run["history_noise"], keyframe_weight=run["keyframe_weight"],
-                         keyframe_threshold=run["keyframe_threshold"])
+                         keyframe_threshold=run["keyframe_threshold"], hold_brake=run["hold_brake"])
         finally:
             if in_main_thread:
                 signal.signal(signal.SIGTERM, previous)
