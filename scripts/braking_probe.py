@@ -118,6 +118,17 @@ def label_stats(root: str, standing_speed: float = 0.5) -> None:
             hard = m & (a2 < -0.5)
             print(f"| {scenario} | {int(m.sum())} | {(a2[m] < -0.5).mean():.4f} | {(a2[m] < -0.9).mean():.4f} | "
                   f"{int(hard.sum())} | {int((hard & (speed < standing_speed)).sum())} |")
+    print(f"\nthe labels of a standing ego (below {standing_speed:g} m/s): `kdp-train --hold-brake {standing_speed:g}` "
+          "turns those with -1 < a2 <= 0 into -1\n")
+    print("| scenario | standing frames | a2 = -1 | -1 < a2 <= -0.5 | -0.5 < a2 <= 0 | 0 < a2 <= 0.2 | a2 > 0.2 |")
+    print("|---|---|---|---|---|---|---|")
+    for i, scenario in enumerate(spec.SCENARIOS):
+        m = (k == i) & (speed < standing_speed)
+        if m.any():
+            x = a2[m]
+            counts = [(x <= -1).sum(), ((x > -1) & (x <= -0.5)).sum(), ((x > -0.5) & (x <= 0)).sum(),
+                      ((x > 0) & (x <= 0.2)).sum(), (x > 0.2).sum()]
+            print(f"| {scenario} | {int(m.sum())} | " + " | ".join(str(int(c)) for c in counts) + " |")
 
 
 def main() -> None:

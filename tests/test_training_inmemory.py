@@ -564,8 +564,40 @@ def test_hold_brake_trains_on_the_changed_labels_and_is_recorded_and_resumed(tmp
     assert drawn and torch.equal(drawn[0], expected), "the batches are drawn from the changed labels"
     assert rec["brake_frames"] == int((cols["action"][:, 1] < -0.5).sum()), \
         "the brake weight is drawn by the recorded labels"
+    assert rec["hold_brake_history"] is False and "hold_history_entries" not in rec
     assert main(["--resume", "--output-dir", str(run), "--hold-brake", "0.3", "--no-progress"]) == 2
     assert "hold_brake differs" in capsys.readouterr().err
+    both = tmp_path / "both"
+    assert _tiny(both, "--hold-brake", "0.5", "--hold-brake-history", steps=1) == 0
+    assert record(both)["hold_brake_history"] is True
+    _, n = inmemory.held_brake_history(cols["observation.state"], cols["episode_index"], 0.5)
+    assert record(both)["hold_history_entries"] == n > 0
+    assert main(["--dataset-root", str(SAMPLE), "--output-dir", str(tmp_path / "bad"), "--hold-brake-history",
+                 "--no-progress"]) == 2
+    assert "--hold-brake-history needs --hold-brake" in capsys.readouterr().err
     assert main(["--dataset-root", str(SAMPLE), "--output-dir", str(tmp_path / "bad"), "--hold-brake", "-1",
                  "--no-progress"]) == 2
     assert "--hold-brake must lie" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_hold_brake_history_reads_minus_one_for_held_commands_of_the_same_episode():
+    from kdp_lerobot import spec
+    from kdp_lerobot.training.inmemory import held_brake_history
+
+    _, cols = load_columns(REPO, SAMPLE)
+    state, ep = cols["observation.state"], cols["episode_index"]
+    out, n = held_brake_history(state, ep, 0.5)
+    standing = spec.ego_speed(state) < 0.5
+    changed = 0
+    for k in (1, 2, 3):
+        col = spec.STATE_NAMES.index(f"action_t-{k}.accel")
+        for i in range(len(state)):
+            applied = float(state[i, col])
+            held = i >= k and ep[i] == ep[i - k] and bool(standing[i - k]) and -1.0 < applied <= 0.0
+            assert float(out[i, col]) == (-1.0 if held else applied)
+            changed += held
+    assert n == changed > 0
+    others = [i for i, name in enumerate(spec.STATE_NAMES) if not name.endswith(".accel")]
+    assert torch.equal(out[:, others], state[:, others]), "only the past accelerator commands change"
+    with pytest.raises(ValueError, match="--hold-brake must lie"):
+        held_brake_history(state, ep, 0.0)

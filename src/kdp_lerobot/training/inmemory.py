@@ -84,11 +84,11 @@ from kdp_lerobot import spec
 #: The kdp_train.json fields that define a run: ``--resume`` refuses to continue with other values.
 RUN_FIELDS = ("dataset_root", "repo_id", "policy_type", "overrides", "steps", "batch_size", "seed", "stratify",
               "ema_decay", "init_from", "brake_weight", "brake_threshold", "brake_min_speed", "history_noise",
-              "keyframe_weight", "keyframe_threshold", "hold_brake")
+              "keyframe_weight", "keyframe_threshold", "hold_brake", "hold_brake_history")
 #: Values of RUN_FIELDS for a kdp_train.json written before the field existed.
 LEGACY_RUN_VALUES = {"ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
                      "brake_min_speed": 0.0, "history_noise": 0.0, "keyframe_weight": 1.0,
-                     "keyframe_threshold": 0.3, "hold_brake": 0.0}
+                     "keyframe_threshold": 0.3, "hold_brake": 0.0, "hold_brake_history": False}
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -275,6 +275,33 @@ def hold_brake_labels(action: torch.Tensor, state: torch.Tensor, max_speed: floa
     out = action.clone()
     out[hold, accel] = -1.0
     return out, int(hold.sum())
+
+
+def held_brake_history(state: torch.Tensor, episode_index: torch.Tensor, max_speed: float) -> tuple[torch.Tensor, int]:
+    """``(state', n)``: ``observation.state`` with every past accelerator command
+    (``action_t-k.accel``) set to -1 where it was applied (k frames earlier, same episode) to an ego
+    standing below ``max_speed`` m/s and did not accelerate (a2 <= 0); ``n`` entries changed.
+
+    The history half of ``--hold-brake``: a policy trained on held-brake labels drives with -1 in
+    its own history at a standstill, and the recorded histories rarely hold one there (the
+    recorder stores the applied action, about 0 at a yield line). Frames before an episode's start
+    (zero padding) stay as they are."""
+    if not 0.0 < max_speed < spec.MAX_SPEED:
+        raise ValueError(f"--hold-brake must lie in (0, {spec.MAX_SPEED:.2f}) m/s (0 = off), got {max_speed}")
+    out, n = state.clone(), 0
+    standing = spec.ego_speed(state) < max_speed
+    for name in spec.STATE_NAMES:
+        if not (name.startswith("action_t-") and name.endswith(".accel")):
+            continue
+        k = int(name[len("action_t-"):].split(".")[0])
+        col = spec.STATE_NAMES.index(name)
+        later = torch.arange(k, len(state))  # frame i reads the command applied in frame i - k
+        same = episode_index[later] == episode_index[later - k]
+        applied = state[later, col]
+        hold = same & standing[later - k] & (applied <= 0.0) & (applied > -1.0)
+        out[later[hold], col] = -1.0
+        n += int(hold.sum())
+    return out, n
 
 
 def history_columns() -> list[int]:
@@ -475,7 +502,7 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
           progress: bool = True, stratify: bool = False, ema_decay: float = 0.0, init_from: str | None = None,
           resume: bool = False, brake_weight: float = 1.0, brake_threshold: float = -0.5,
           brake_min_speed: float = 0.0, history_noise: float = 0.0, keyframe_weight: float = 1.0,
-          keyframe_threshold: float = 0.3, hold_brake: float = 0.0) -> Path:
+          keyframe_threshold: float = 0.3, hold_brake: float = 0.0, hold_brake_history: bool = False) -> Path:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from tqdm import tqdm
@@ -502,6 +529,8 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
                          "keyframes it selects)")
     if hold_brake != 0.0:  # refuse bad values before loading anything
         hold_brake_labels(torch.zeros(1, len(spec.ACTION_NAMES)), torch.zeros(1, len(spec.STATE_NAMES)), hold_brake)
+    if hold_brake_history and hold_brake == 0.0:
+        raise ValueError("--hold-brake-history needs --hold-brake (the speed below which a brake is held)")
     if init_from is not None:
         init_from = str(Path(init_from).resolve())
     record = {"dataset_root": str(dataset_root), "repo_id": repo_id, "policy_type": policy_type,
@@ -510,7 +539,7 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
               "brake_threshold": float(brake_threshold), "brake_min_speed": float(brake_min_speed),
               "history_noise": float(history_noise), "keyframe_weight": float(keyframe_weight),
               "keyframe_threshold": float(keyframe_threshold), "hold_brake": float(hold_brake),
-              "save_freq": save_freq, "log_freq": log_freq}
+              "hold_brake_history": bool(hold_brake_history), "save_freq": save_freq, "log_freq": log_freq}
     if resume:
         saved, resume_dir = saved_record(out)
         _check_same_run(saved, record)
@@ -568,6 +597,9 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
     if hold_brake != 0.0:  # after the weights: they are drawn by the recorded labels
         columns["action"], record["hold_frames"] = hold_brake_labels(columns["action"], columns["observation.state"],
                                                                      hold_brake)
+        if hold_brake_history:
+            columns["observation.state"], record["hold_history_entries"] = held_brake_history(
+                columns["observation.state"], columns["episode_index"], hold_brake)
     if history_noise > 0:
         sampler.add_history_noise(history_noise, history_columns())
     opt_cfg = cfg.get_optimizer_preset()
@@ -653,7 +685,7 @@ def _load_training_state(folder: Path, policy, optimizer, scheduler, gen, ema) -
 RUN_DEFAULTS = {"policy_type": "kdp", "policy": [], "steps": 10000, "batch_size": 64, "seed": 0, "stratify": False,
                 "ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
                 "brake_min_speed": 0.0, "history_noise": 0.0, "keyframe_weight": 1.0, "keyframe_threshold": 0.3,
-                "hold_brake": 0.0}
+                "hold_brake": 0.0, "hold_brake_history": False}
 
 
 def _interrupt(signum, frame):
@@ -708,6 +740,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hold-brake", type=float, default=keep, metavar="V",
                    help="train on a2 = -1 (full brake) wherever the recorded ego stands below V m/s and its label "
                         "does not accelerate (a2 <= 0), the labels that hold a car at a yield line; default: 0 (off)")
+    p.add_argument("--hold-brake-history", action="store_true", default=keep,
+                   help="with --hold-brake: also read -1 for the past accelerator commands in observation.state "
+                        "that were applied to a standing ego without accelerating (as the policy's own history "
+                        "then holds)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --output-dir from checkpoints/last; other run arguments, if given, "
                         "must equal the saved kdp_train.json")
@@ -746,7 +782,8 @@ def main(argv: list[str] | None = None) -> int:
                          init_from=run["init_from"], resume=run["resume"], brake_weight=run["brake_weight"],
                          brake_threshold=run["brake_threshold"], brake_min_speed=run["brake_min_speed"],
                          history_noise=run["history_noise"], keyframe_weight=run["keyframe_weight"],
-                         keyframe_threshold=run["keyframe_threshold"], hold_brake=run["hold_brake"])
+                         keyframe_threshold=run["keyframe_threshold"], hold_brake=run["hold_brake"],
+                         hold_brake_history=run["hold_brake_history"])
         finally:
             if in_main_thread:
                 signal.signal(signal.SIGTERM, previous)
