@@ -83,7 +83,7 @@ def episode(env, expert, seed: int, actor=None) -> tuple[list[dict], str]:
         step += 1
     for r in rows:
         r["to_end"] = step - r.pop("step")
-    end = "success" if info["is_success"] else info.get("termination") or "time limit"
+    end = "success" if info["is_success"] else "crash" if info["crashed"] else info.get("termination") or "time limit"
     return rows, end
 
 
@@ -173,8 +173,8 @@ def main() -> None:
     who = f"{args.style} expert" if actor is None else f"{args.policy}, judged by the {args.style} expert"
     table = summarize(rows, args.bands)
     print_table(f"{args.scenario}, {len(seeds)} episodes ({who}), binding give-way decisions:", table)
-    crashes = [s for s, end in ends.items() if end == "collision"]
-    late = summarize([r for r in rows if r["end"] == "collision" and r["to_end"] <= args.last])
+    crashes = [s for s, end in ends.items() if end == "crash"]
+    late = summarize([r for r in rows if r["end"] == "crash" and r["to_end"] <= args.last])
     if crashes:
         print_table(f"the last {args.last} decisions of the {len(crashes)} episodes that crash:", late)
     unseen = {r["seed"] for r in rows if not any(r["seen"])}

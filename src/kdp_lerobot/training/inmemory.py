@@ -30,7 +30,8 @@ Options beyond ``lerobot-train``'s data path:
   ``pretrained_model`` then holds the EMA weights; the raw weights go to ``training_state/``.
 - ``--resume --output-dir DIR``: continue from ``DIR/checkpoints/last``. Arguments left out are
   taken from the saved ``kdp_train.json``; those given must equal it (dataset, policy type,
-  overrides, steps, batch size, seed, stratify, EMA decay, init, brake weighting, keyframe weighting, history noise);
+  overrides, steps, batch size, seed, stratify, EMA decay, init, brake weighting, keyframe weighting, history noise,
+  held brakes);
   ``--save-freq``, ``--log-freq`` and ``--threads`` may change and, left out, are the saved run's. The run is then the same as
   an uninterrupted one (same batches, same noise, same weights). ``train_log.jsonl`` is appended
   to, after dropping entries past the checkpoint's step.
@@ -50,6 +51,12 @@ Options beyond ``lerobot-train``'s data path:
   accelerating, and in DAgger data the decisions where the expert disagrees with what was driven
   (the keyframes of Wen et al., "Keyframe-Focused Visual Imitation Learning", 2021). Unlike
   ``--brake-weight`` it favours no direction. With both flags a frame's weights multiply.
+- ``--hold-brake V`` (m/s, 0 = off): train on a2 = -1 wherever the recorded ego stands below V and
+  its label does not accelerate (the labels that hold a car at a yield line lie around 0, beside
+  the small positive ones that start it); ``--hold-brake-history`` also reads -1 for the past
+  accelerator commands in ``observation.state`` that were applied to such a standing ego, as the
+  policy's own history then holds. The dataset stays as recorded; the brake weights are drawn by
+  the recorded labels.
 - ``--history-noise STD`` (0 = off): N(0, STD^2) noise on the past actions in ``observation.state``
   of every drawn sample (clipped to [-1, 1]), so the policy cannot predict its next action by
   copying the last ones (the copycat problem of imitation with an action history).
