@@ -60,7 +60,7 @@ def episode(env, expert, seed: int, actor=None) -> tuple[list[dict], str]:
     while not done:
         traffic, e = base.traffic, base.ego
         triggers: list = []
-        stop = traffic.ego_stop_distance(cfg.yield_gap_time, triggers)
+        stop = traffic.ego_stop_distance(cfg.yield_gap_time, triggers, cfg.sight_range)
         if np.isfinite(stop) and triggers:
             scene = base.scene()
             params = DriverParams(expert.target_speed(scene), cfg.time_gap, cfg.max_acc, cfg.comfort_dec, cfg.min_gap, 0.0)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import kdp_lerobot  # noqa: F401  (registers the envs)
+from kdp_lerobot import spec
 from kdp_lerobot.env import ENV_SPECS
 from kdp_lerobot.expert import RuleExpert
 
@@ -172,3 +173,36 @@ def test_recent_crash_partners_are_the_cars_the_ego_hit():
     hit = view.recent_crash_partners(0.2)
     assert view.cars.uid[hit].tolist() == [target.uid]
     assert view.cars.crashed.tolist() == [False, True] and abs(view.cars.crashed_at[hit[0]] - view.time) < 0.2
+
+
+def test_give_way_lists_its_cars_and_a_sight_range_ignores_the_farther_ones():
+    """``triggers`` names the cars the ego gives way to; with a ``sight`` shorter than the
+    distance to all of them it no longer gives way to them, and a sight beyond all of them changes
+    nothing. The ``sighted`` expert style passes the LiDAR's range."""
+    from kdp_lerobot.expert import RuleExpert, expert_config
+
+    env = gym.make(spec.env_id("Roundabout"))
+    expert = RuleExpert(expert_config("smooth"))
+    found = None
+    for seed in range(100000, 100010):
+        env.reset(seed=seed)
+        u = env.unwrapped
+        for _ in range(400):
+            t = u.traffic
+            triggers: list = []
+            stop = t.ego_stop_distance(3.0, triggers)
+            if np.isfinite(stop) and len(triggers) == 1:
+                found = (u, t, stop, triggers[0])
+                break
+            if any(env.step(expert.act(env))[2:4]):
+                break
+        if found:
+            break
+    assert found, "the expert gives way to one car in some Roundabout episode"
+    u, t, stop, (route, s_o) = found
+    assert any(c.route == route and c.s == s_o for c in u.cars)
+    far = float(np.hypot(*(t.routes[route].position(s_o) - u.ego.pos)))
+    assert t.ego_stop_distance(3.0, sight=far + 1.0) == stop == u.scene().stop_distance(3.0)
+    assert t.ego_stop_distance(3.0, sight=far - 1.0) > stop
+    assert expert_config("sighted").sight_range == spec.LIDAR_RANGE
+    env.close()

@@ -284,7 +284,7 @@ class Traffic:
 
     def yield_distance(self, route: int, s: float, v: float, ticket: int, politeness: float = 0.0,
                        is_ego: bool = False, gap_time: float = YIELD_GAP_TIME,
-                       triggers: list | None = None) -> float:
+                       triggers: list | None = None, sight: float = np.inf) -> float:
         """Distance from the front bumper to where this agent must stop to give way (inf: go).
 
         The rules every car follows (the expert uses the same rules with a wider ``gap_time``):
@@ -293,6 +293,8 @@ class Traffic:
         the other would arrive before this agent is through the conflict plus ``gap_time``. An agent
         that can no longer stop goes on. ``triggers``, if given, receives ``(route, s)`` of each
         agent given way to (one per conflict; what ``scripts/yield_visibility.py`` inspects).
+        A finite ``sight`` (m, the ego only) ignores the agents whose place on their route lies
+        farther than that from the ego, as a driver who sees only as far as its LiDAR would.
         """
         box = self.keep_box_clear
         if box and self.in_junction(route, s):
@@ -317,6 +319,8 @@ class Traffic:
                 d_o = cv.s_other - (s_o + CAR_LENGTH / 2)
                 if s_o - CAR_LENGTH / 2 > cv.end_other + CLEAR_MARGIN or d_o > APPROACH_ZONE + 15:
                     continue  # already through, or far away
+                if np.isfinite(sight) and np.hypot(*(self.routes[cv.other].position(s_o) - self.ego.pos)) > sight:
+                    continue  # out of the ego's sight
                 committed_o = d_o < 0 or d_o < stopping_distance(v_o, 6.0) or (
                     box and self.in_junction(cv.other, s_o))
                 t_o = max(d_o, 0.0) / max(v_o, 0.5)
@@ -345,11 +349,12 @@ class Traffic:
         gap, v_lead = self.table.leaders(np.array([e.route]), np.array([e.s]), pos, hdg, spd, np.array([n]))
         return float(gap[0]), float(v_lead[0])
 
-    def ego_stop_distance(self, gap_time: float = YIELD_GAP_TIME, triggers: list | None = None) -> float:
+    def ego_stop_distance(self, gap_time: float = YIELD_GAP_TIME, triggers: list | None = None,
+                          sight: float = np.inf) -> float:
         """:meth:`yield_distance` for the ego, with its ticket and a margin of ``gap_time``."""
         e = self.ego
         return self.yield_distance(e.route, e.s, e.speed, self.ego_ticket, is_ego=True, gap_time=gap_time,
-                                   triggers=triggers)
+                                   triggers=triggers, sight=sight)
 
     # ----------------------------------------------------------------------------- stepping
     def step(self, dt: float, now: float, lane_change) -> None:

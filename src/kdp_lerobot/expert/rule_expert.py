@@ -32,15 +32,20 @@ class ExpertConfig:
     yield_gap_time: float = 3.0  # s of margin at conflicts (background drivers use 1.8 s)
     lookahead_min: float = 5.0  # m, pure pursuit
     lookahead_gain: float = 0.6  # s, pure-pursuit look-ahead grows with speed
+    sight_range: float = float("inf")  # m: give way only to cars this close (the LiDAR's 50 m: what the policy sees)
 
 
 #: Named driving styles (``kdp-record --expert-style``, ``scripts/bench_expert.py --style``): the
 #: ExpertConfig fields that differ from the defaults. ``smooth`` accelerates at up to 1.0 m/s^2 and
 #: plans its braking at 1.5 m/s^2 (IDM's a and b), which lowers the acceleration variance the
-#: paper reports as comfort; docs/expert.md has its closed-loop results.
+#: paper reports as comfort; docs/expert.md has its closed-loop results. ``sighted`` is ``smooth``
+#: giving way only to cars within the LiDAR's range of the ego, so that its yielding depends on
+#: nothing the policy's observation cannot show from afar (docs/results.md, "Can the policy see
+#: what its teacher yields to?").
 EXPERT_STYLES: dict[str, dict[str, float]] = {
     "default": {},
     "smooth": {"max_acc": 1.0, "comfort_dec": 1.5},
+    "sighted": {"max_acc": 1.0, "comfort_dec": 1.5, "sight_range": spec.LIDAR_RANGE},
 }
 
 
@@ -95,7 +100,7 @@ class RuleExpert:
         params = DriverParams(self.target_speed(scene), cfg.time_gap, cfg.max_acc, cfg.comfort_dec, cfg.min_gap, 0.0)
         gap, v_lead = scene.leader()
         acc = idm_acceleration(e.speed, gap, v_lead, params)
-        stop = scene.stop_distance(cfg.yield_gap_time)
+        stop = scene.stop_distance(cfg.yield_gap_time, cfg.sight_range)
         if np.isfinite(stop):
             acc = min(acc, idm_acceleration(e.speed, max(stop, 0.0), 0.0, params))
         a2 = acc / spec.MAX_THROTTLE_ACC if acc >= 0 else acc / spec.MAX_BRAKE_DEC
