@@ -319,7 +319,7 @@ class Traffic:
                 d_o = cv.s_other - (s_o + CAR_LENGTH / 2)
                 if s_o - CAR_LENGTH / 2 > cv.end_other + CLEAR_MARGIN or d_o > APPROACH_ZONE + 15:
                     continue  # already through, or far away
-                if np.isfinite(sight) and np.hypot(*(self.routes[cv.other].position(s_o) - self.ego.pos)) > sight:
+                if is_ego and np.isfinite(sight) and np.hypot(*(self.routes[cv.other].position(s_o) - self.ego.pos)) > sight:
                     continue  # out of the ego's sight
                 committed_o = d_o < 0 or d_o < stopping_distance(v_o, 6.0) or (
                     box and self.in_junction(cv.other, s_o))
