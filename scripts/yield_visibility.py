@@ -48,35 +48,27 @@ def episode(env, expert, seed: int, actor=None) -> tuple[list[dict], str]:
     """Every binding give-way decision of one episode, and how it ended. The expert drives, or with
     ``actor`` (a policy from ``load_policy_actor``) the policy drives and the expert only judges
     the states it reaches (as DAgger would label them). Each row gets ``to_end``: decisions left."""
-    from kdp_lerobot.env.traffic import DriverParams, idm_acceleration
-
     if actor is not None:
         actor.reset([seed])
     obs, _ = env.reset(seed=seed)
     base = env.unwrapped
-    cfg = expert.config
     rows = []
     step, done = 0, False
     while not done:
-        traffic, e = base.traffic, base.ego
+        e = base.ego
         triggers: list = []
-        stop = traffic.ego_stop_distance(cfg.yield_gap_time, triggers, cfg.sight_range)
-        if np.isfinite(stop) and triggers:
-            scene = base.scene()
-            params = DriverParams(expert.target_speed(scene), cfg.time_gap, cfg.max_acc, cfg.comfort_dec, cfg.min_gap, 0.0)
-            gap, v_lead = scene.leader()
-            binding = idm_acceleration(e.speed, max(stop, 0.0), 0.0, params) < idm_acceleration(e.speed, gap, v_lead, params)
-            if binding:
-                idx = []
-                for route, s_o in triggers:
-                    j = next((k for k, c in enumerate(base.cars) if c.route == route and c.s == s_o), None)
-                    if j is not None:
-                        idx.append(j)
-                seen = seen_by_lidar(base, idx)
-                dist = [float(np.hypot(*(base.cars[j].pos - e.pos))) for j in idx]
-                rows.append({"ego_route": base.routes[e.route].name, "ego_s": round(float(e.s), 1),
-                             "ego_speed": round(float(e.speed), 2), "seen": seen,
-                             "distance": [round(d, 1) for d in dist], "step": step})
+        acc_follow, acc_stop = expert.accelerations(base.scene(), triggers)
+        if triggers and acc_stop < acc_follow:  # binding: the stop point, not the car ahead, sets the accelerator
+            idx = []
+            for route, s_o in triggers:
+                j = next((k for k, c in enumerate(base.cars) if c.route == route and c.s == s_o), None)
+                if j is not None:
+                    idx.append(j)
+            seen = seen_by_lidar(base, idx)
+            dist = [float(np.hypot(*(base.cars[j].pos - e.pos))) for j in idx]
+            rows.append({"ego_route": base.routes[e.route].name, "ego_s": round(float(e.s), 1),
+                         "ego_speed": round(float(e.speed), 2), "seen": seen,
+                         "distance": [round(d, 1) for d in dist], "step": step})
         action = expert.act(env) if actor is None else actor.act([env], [obs])[0]
         obs, _, term, trunc, info = env.step(action)
         done = term or trunc

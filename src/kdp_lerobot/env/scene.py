@@ -149,12 +149,14 @@ class SceneView:
         centre along the path minus one car length, what car-following (IDM) uses."""
         return self._current().ego_leader()
 
-    def stop_distance(self, gap_time: float = YIELD_GAP_TIME, sight: float = np.inf) -> float:
+    def stop_distance(self, gap_time: float = YIELD_GAP_TIME, sight: float = np.inf,
+                      triggers: list | None = None) -> float:
         """Distance from the ego's front bumper to where it must stop to give way under the traffic
         rules the background cars follow, if it wants ``gap_time`` s of margin between its exit from
         a conflict and the arrival of whoever has the right of way; ``inf``: nothing to yield to.
-        ``sight`` (m): give way only to agents within that distance of the ego."""
-        return self._current().ego_stop_distance(gap_time, sight=sight)
+        ``sight`` (m): give way only to agents within that distance of the ego. ``triggers``, if
+        given, receives ``(route, s)`` of each agent given way to (``Traffic.yield_distance``)."""
+        return self._current().ego_stop_distance(gap_time, triggers, sight)
 
     def recent_crash_partners(self, window: float) -> np.ndarray:
         """Indices into :attr:`cars` of the cars that crashed within ``window`` s of now (the cars

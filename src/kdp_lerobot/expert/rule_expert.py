@@ -94,14 +94,20 @@ class RuleExpert:
                 v = min(v, np.sqrt(v_curve**2 + 2 * cfg.comfort_dec * dist))
         return float(v)
 
-    def act(self, env) -> np.ndarray:
-        scene = env.unwrapped.scene()
+    def accelerations(self, scene: SceneView, triggers: list | None = None) -> tuple[float, float]:
+        """(IDM acceleration behind the car ahead, IDM acceleration towards the stop point where the
+        traffic rules make the ego give way; ``inf`` when there is none), in m/s^2. The expert
+        drives the smaller; ``triggers`` receives the agents it gives way to
+        (``SceneView.stop_distance``)."""
         e, cfg = scene.ego, self.config
         params = DriverParams(self.target_speed(scene), cfg.time_gap, cfg.max_acc, cfg.comfort_dec, cfg.min_gap, 0.0)
         gap, v_lead = scene.leader()
-        acc = idm_acceleration(e.speed, gap, v_lead, params)
-        stop = scene.stop_distance(cfg.yield_gap_time, cfg.sight_range)
-        if np.isfinite(stop):
-            acc = min(acc, idm_acceleration(e.speed, max(stop, 0.0), 0.0, params))
+        stop = scene.stop_distance(cfg.yield_gap_time, cfg.sight_range, triggers)
+        acc_stop = idm_acceleration(e.speed, max(stop, 0.0), 0.0, params) if np.isfinite(stop) else np.inf
+        return idm_acceleration(e.speed, gap, v_lead, params), acc_stop
+
+    def act(self, env) -> np.ndarray:
+        scene = env.unwrapped.scene()
+        acc = min(self.accelerations(scene))
         a2 = acc / spec.MAX_THROTTLE_ACC if acc >= 0 else acc / spec.MAX_BRAKE_DEC
         return np.array([self.steering(scene), np.clip(a2, -1.0, 1.0)], dtype=np.float32)

@@ -265,6 +265,14 @@ def keyframe_weights(action: torch.Tensor, state: torch.Tensor, weight: float, t
     return torch.where(change.abs() > threshold, torch.tensor(float(weight)), torch.tensor(1.0)).to(torch.float64)
 
 
+def _held(a2: torch.Tensor, standing: torch.Tensor, max_speed: float) -> torch.Tensor:
+    """Where ``--hold-brake max_speed`` reads -1: a standing ego and an accelerator command ``a2``
+    that does not accelerate and is not already -1. Refuses a speed outside (0, MAX_SPEED)."""
+    if not 0.0 < max_speed < spec.MAX_SPEED:
+        raise ValueError(f"--hold-brake must lie in (0, {spec.MAX_SPEED:.2f}) m/s (0 = off), got {max_speed}")
+    return standing & (a2 <= 0.0) & (a2 > -1.0)
+
+
 def hold_brake_labels(action: torch.Tensor, state: torch.Tensor, max_speed: float) -> tuple[torch.Tensor, int]:
     """``(action', n)``: the recorded actions with the accelerator label ``a2`` set to -1 (full brake)
     in every frame whose ego stands below ``max_speed`` m/s (its ``observation.state``) and whose
@@ -275,10 +283,8 @@ def hold_brake_labels(action: torch.Tensor, state: torch.Tensor, max_speed: floa
     starts or creeps. A policy whose samples scatter around such a label creeps into the conflict.
     A standing car brakes at -1 to the same effect on its motion (the ego cannot roll back), so the
     label that holds it can be the unambiguous one."""
-    if not 0.0 < max_speed < spec.MAX_SPEED:
-        raise ValueError(f"--hold-brake must lie in (0, {spec.MAX_SPEED:.2f}) m/s (0 = off), got {max_speed}")
     accel = spec.ACTION_NAMES.index("accel")
-    hold = (spec.ego_speed(state) < max_speed) & (action[:, accel] <= 0.0) & (action[:, accel] > -1.0)
+    hold = _held(action[:, accel], spec.ego_speed(state) < max_speed, max_speed)
     out = action.clone()
     out[hold, accel] = -1.0
     return out, int(hold.sum())
@@ -293,19 +299,13 @@ def held_brake_history(state: torch.Tensor, episode_index: torch.Tensor, max_spe
     its own history at a standstill, and the recorded histories rarely hold one there (the
     recorder stores the applied action, about 0 at a yield line). Frames before an episode's start
     (zero padding) stay as they are."""
-    if not 0.0 < max_speed < spec.MAX_SPEED:
-        raise ValueError(f"--hold-brake must lie in (0, {spec.MAX_SPEED:.2f}) m/s (0 = off), got {max_speed}")
     out, n = state.clone(), 0
     standing = spec.ego_speed(state) < max_speed
-    for name in spec.STATE_NAMES:
-        if not (name.startswith("action_t-") and name.endswith(".accel")):
-            continue
-        k = int(name[len("action_t-"):].split(".")[0])
-        col = spec.STATE_NAMES.index(name)
+    for k in range(1, spec.ACTION_HISTORY + 1):
+        col = spec.STATE_NAMES.index(f"action_t-{k}.accel")
         later = torch.arange(k, len(state))  # frame i reads the command applied in frame i - k
         same = episode_index[later] == episode_index[later - k]
-        applied = state[later, col]
-        hold = same & standing[later - k] & (applied <= 0.0) & (applied > -1.0)
+        hold = same & _held(state[later, col], standing[later - k], max_speed)
         out[later[hold], col] = -1.0
         n += int(hold.sum())
     return out, n
