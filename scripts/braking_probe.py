@@ -2,6 +2,7 @@
 
     .venv/bin/python scripts/braking_probe.py --policy checkpoints/kdp_small --scenario Intersection --seed 100056
     .venv/bin/python scripts/braking_probe.py --dataset-root outputs/data_smooth_r2x
+    .venv/bin/python scripts/braking_probe.py --dataset-root outputs/data_smooth_r2x --policy checkpoints/kdp_small --scenario Roundabout
 
 With ``--policy``: the checkpoint drives one held-out episode exactly as ``kdp-benchmark`` would (its
 own settings or ``--temporal-ensemble-coeff``, the sampler seeded with the episode seed, DDIM-10 by
@@ -11,7 +12,9 @@ state, as DAgger would label it. Each printed row: the step, the ego's route pos
 the leader the expert follows (``SceneView.leader()``: the nearest car on the ego's path within
 60 m, its gap bumper to bumper along the path and its speed), then the policy's and the expert's accelerator
 ``a2`` (brake below 0, full brake at -1); with ``--cars R`` also the cars within R m (what a
-standing leader is waiting for). Rows start at ``--from-s`` metres and come every
+standing leader is waiting for); with ``--samples K`` also how K fresh plans from the same
+observation history spread their first ``a2`` (10th, 50th and 90th percentile, the share above
+0.05: what the policy might have done instead). Rows start at ``--from-s`` metres and come every
 ``--every`` decisions; the last row is the end of the episode. A last table averages both
 accelerators over every decision of the episode, apart for decisions with and without a leader.
 
@@ -19,6 +22,12 @@ With ``--dataset-root``: how often the dataset's labels brake hard (``a2`` below
 -0.9), per scenario: the share of frames a policy sees such a label in, and how many of the hard
 brakes (``a2`` < -0.5) hold a standing ego (below ``--standing-speed`` m/s) rather than slow a
 moving one (the frames ``kdp-train --brake-min-speed`` leaves out or keeps).
+
+With both: instead of a trace, can the policy tell a standing ego's labels apart? At up to
+``--frames`` recorded frames of ``--scenario`` where the ego stands (below ``--standing-speed``)
+and the label holds it (-0.5 < a2 <= 0), and as many where the label starts it (a2 >= 0.15), the
+policy samples one plan from the recorded observation history (the frame and the one before, as
+in training; each with its own generator) and the table compares its first ``a2`` with the label.
 """
 
 from __future__ import annotations
@@ -45,6 +54,7 @@ def trace(args) -> None:
     env = make_env(spec.env_id(args.scenario), actor)
     actor.reset([args.seed])
     obs, _ = env.reset(seed=args.seed)
+    policy = actor.policy
     print(f"{args.policy} in {args.scenario}, seed {args.seed}\n")
     traffic = env.unwrapped.traffic
     if args.cars:
@@ -53,8 +63,9 @@ def trace(args) -> None:
                           f"against {cv.prio_other})" for cv in traffic.views[ego_route]) or "no other route"
         print(f"The ego drives route {ego_route}; it meets {meets}.\n")
     cars_col = f" cars within {args.cars:g} m: route, s (m), speed (m/s), stops in (m) |" if args.cars else ""
-    print(f"| step | s (m) | speed (m/s) | leader: gap (m), speed (m/s) | policy a2 | expert a2 |{cars_col}")
-    print("|---|---|---|---|---|---|" + ("---|" if args.cars else ""))
+    samples_col = f" {args.samples} samples' a2: p10, p50, p90, share > 0.05 |" if args.samples else ""
+    print(f"| step | s (m) | speed (m/s) | leader: gap (m), speed (m/s) | policy a2 | expert a2 |{samples_col}{cars_col}")
+    print("|---|---|---|---|---|---|" + ("---|" if args.samples else "") + ("---|" if args.cars else ""))
     step, done, row = 0, False, None
     pairs = {"no leader": [], "a leader": []}  # (policy a2, expert a2) of every decision
     while not done:
@@ -64,12 +75,17 @@ def trace(args) -> None:
         gap, v_lead = scene.leader()
         row = (f"| {step} | {scene.ego.s:.1f} | {scene.ego.speed:.2f} | "
                f"{'-' if np.isinf(gap) else f'{gap:.1f}, {v_lead:.2f}'} | {action[1]:+.2f} | {label[1]:+.2f} |")
-        if args.cars:
-            row += f" {nearby_cars(traffic, env.unwrapped.ego.pos, args.cars)} |"
+        cars = f" {nearby_cars(traffic, env.unwrapped.ego.pos, args.cars)} |" if args.cars else ""
         pairs["no leader" if np.isinf(gap) else "a leader"].append((action[1], label[1]))
         if scene.ego.s >= args.from_s and step % args.every == 0:
-            print(row)
+            if args.samples:  # the queues hold this decision's history: draw fresh plans from it
+                a2 = fresh_samples(actor, policy, args.samples, seed=args.seed * 1000 + step)
+                q = np.percentile(a2, [10, 50, 90])
+                row += f" {q[0]:+.2f}, {q[1]:+.2f}, {q[2]:+.2f}, {(a2 > 0.05).mean():.2f} |"
+            print(row + cars)
             row = None
+        else:
+            row += (" - |" if args.samples else "") + cars
         obs, _, terminated, truncated, info = env.step(action)
         done = terminated or truncated
         step += 1
@@ -83,6 +99,16 @@ def trace(args) -> None:
             policy_a2, expert_a2 = np.mean(got, axis=0)
             print(f"| {name} | {len(got)} | {policy_a2:+.3f} | {expert_a2:+.3f} |")
     env.close()
+
+
+def fresh_samples(actor, policy, k: int, seed: int) -> np.ndarray:
+    """The first a2 of ``k`` plans sampled from the observation history in the policy's queues."""
+    import torch
+
+    generators = [torch.Generator().manual_seed(seed * 100 + i) for i in range(k)]
+    with torch.inference_mode():
+        plans = torch.cat([policy.predict_action_chunk({}, generator=[g], n_actions=1)[:, 0] for g in generators])
+        return actor.post(plans).numpy()[:, 1]
 
 
 def nearby_cars(traffic, ego_pos, radius: float) -> str:
@@ -131,6 +157,57 @@ def label_stats(root: str, standing_speed: float = 0.5) -> None:
             print(f"| {scenario} | {int(m.sum())} | " + " | ".join(str(int(c)) for c in counts) + " |")
 
 
+def standing_test(args) -> None:
+    """The policy's first a2 at recorded standing frames whose label holds or starts the ego."""
+    import pyarrow.parquet as pq
+    import torch
+
+    from kdp_lerobot.evaluation.benchmark import load_policy_actor
+
+    torch.set_num_threads(args.threads)
+    files = sorted(glob.glob(str(Path(args.dataset_root) / "data" / "*" / "*.parquet")))
+    cols = ["observation.state", "observation.environment_state", "action", "episode_index", "scenario_index"]
+    tables = [pq.read_table(f, columns=cols, use_threads=False) for f in files]
+
+    def column(name):
+        return np.concatenate([np.asarray(t.column(name).to_pylist(), dtype=np.float32) for t in tables])
+
+    state, lidar, a2 = column("observation.state"), column("observation.environment_state"), column("action")[:, 1]
+    episode = np.concatenate([t.column("episode_index").to_numpy() for t in tables])
+    k = np.concatenate([np.asarray(t.column("scenario_index").to_pylist()).astype(int).ravel() for t in tables])
+    ok = (k == spec.SCENARIOS.index(args.scenario)) & (spec.ego_speed(state) < args.standing_speed)
+    ok[0] = False
+    ok[1:] &= episode[1:] == episode[:-1]  # the frame before is of the same episode
+    actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps)
+    if actor.config.n_obs_steps != 2 or actor.config.obs_stride != 1:
+        raise SystemExit("braking_probe: the standing test builds histories of two consecutive frames "
+                         f"(n_obs_steps 2, obs_stride 1); this policy has {actor.config.n_obs_steps}, "
+                         f"{actor.config.obs_stride}")
+    rng = np.random.default_rng(0)
+    print(f"\n{args.policy} at standing {args.scenario} frames of {args.dataset_root} (below "
+          f"{args.standing_speed:g} m/s; one sample each)\n")
+    print("| label | frames there | tested | mean label a2 | mean policy a2 | policy a2 > 0.05 | policy a2 <= 0 |")
+    print("|---|---|---|---|---|---|---|")
+    for name, where in (("holds: -0.5 < a2 <= 0", ok & (a2 > -0.5) & (a2 <= 0)), ("starts: a2 >= 0.15", ok & (a2 >= 0.15))):
+        idx = np.flatnonzero(where)
+        if not len(idx):
+            print(f"| {name} | 0 | 0 | - | - | - | - |")
+            continue
+        pick = np.sort(rng.choice(idx, size=min(args.frames, len(idx)), replace=False))
+        got = []
+        for chunk in np.array_split(pick, -(-len(pick) // 100)):
+            batch = {"observation.state": torch.from_numpy(np.stack([state[chunk - 1], state[chunk]], 1)),
+                     "observation.environment_state": torch.from_numpy(np.stack([lidar[chunk - 1], lidar[chunk]], 1))}
+            actor.policy.reset()
+            generators = [torch.Generator().manual_seed(int(i)) for i in chunk]
+            with torch.inference_mode():
+                first = actor.policy.predict_action_chunk(actor.pre(batch), generator=generators, n_actions=1)[:, 0]
+                got.append(actor.post(first).numpy()[:, 1])
+        got = np.concatenate(got)
+        print(f"| {name} | {len(idx)} | {len(pick)} | {a2[pick].mean():+.3f} | {got.mean():+.3f} | "
+              f"{(got > 0.05).mean():.2f} | {(got <= 0).mean():.2f} |")
+
+
 def main() -> None:
     from kdp_lerobot.evaluation.benchmark import ensemble_coeff_arg
 
@@ -145,18 +222,26 @@ def main() -> None:
     p.add_argument("--temporal-ensemble-coeff", type=ensemble_coeff_arg, default=None, metavar="COEFF|off",
                    help="as in kdp-benchmark (default: the checkpoint's)")
     p.add_argument("--threads", type=spec.threads_arg, default=1)
+    p.add_argument("--samples", type=int, default=0, metavar="K",
+                   help="also show how K fresh plans from the same history spread their first a2, in every printed row")
     p.add_argument("--cars", type=float, default=0.0, metavar="R",
                    help="also list the background cars within R m of the ego in every row (route, route "
                         "position, speed, where the yield rules stop it), after the conflicts of the ego's route")
     p.add_argument("--dataset-root", help="a LeRobot dataset root: the share of hard-braking labels")
     p.add_argument("--standing-speed", type=float, default=0.5,
                    help="with --dataset-root: a hard brake below this speed (m/s) holds a standing ego")
+    p.add_argument("--frames", type=int, default=600,
+                   help="with --dataset-root and --policy: standing frames tested per kind of label")
     args = p.parse_args()
+    if args.samples < 0 or args.frames < 1:
+        p.error(f"--samples must be >= 0 and --frames >= 1, got {args.samples} and {args.frames}")
     if not args.policy and not args.dataset_root:
         p.error("give --policy (trace an episode) or --dataset-root (label statistics)")
     if args.dataset_root:
         label_stats(args.dataset_root, args.standing_speed)
-    if args.policy:
+        if args.policy:
+            standing_test(args)
+    elif args.policy:
         trace(args)
 
 

@@ -21,7 +21,7 @@ episode's sampler generator is seeded with its seed, as in kdp-benchmark, so on 
 thread count these are the benchmark's own episodes (the same failures; docs/results.md checks it
 for the shipped checkpoint) and the table is a breakdown of its failures. The policy runs with its
 checkpoint's settings (the shipped one: temporal ensembling) unless ``--temporal-ensemble-coeff``
-says otherwise.
+or ``--ensemble-brake-dim`` say otherwise.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 import kdp_lerobot  # noqa: F401  (registers the envs)
 from kdp_lerobot import spec
-from kdp_lerobot.evaluation.benchmark import ensemble_coeff_arg, load_policy_actor, make_env, run_wave
+from kdp_lerobot.evaluation.benchmark import brake_dim_arg, ensemble_coeff_arg, load_policy_actor, make_env, run_wave
 from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
 
 
@@ -71,6 +71,8 @@ def main() -> None:
     p.add_argument("--num-inference-steps", type=int, default=10)
     p.add_argument("--temporal-ensemble-coeff", type=ensemble_coeff_arg, default=None, metavar="COEFF|off",
                    help="as in kdp-benchmark (default: the checkpoint's)")
+    p.add_argument("--ensemble-brake-dim", type=brake_dim_arg, default=None, metavar="DIM|off",
+                   help="as in kdp-benchmark (default: the checkpoint's)")
     p.add_argument("--batch-envs", type=int, default=10,
                    help="envs stepped together, one policy call per step for all of them (the episodes do not "
                         "depend on it: each has its own sampler generator)")
@@ -82,7 +84,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     try:
         actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps,
-                                  temporal_ensemble_coeff=args.temporal_ensemble_coeff)
+                                  temporal_ensemble_coeff=args.temporal_ensemble_coeff,
+                                  temporal_ensemble_brake_dim=args.ensemble_brake_dim)
     except ValueError as err:
         p.exit(2, f"{p.prog}: error: {err}\n")
     records = []

@@ -242,6 +242,31 @@ def test_shipped_checkpoint_ensembles_unless_told_off(shipped_checkpoint, tmp_pa
                     "--temporal-ensemble-coeff", "off", "--no-progress", "--out", str(tmp_path)]) == 0
 
 
+def test_ensemble_brake_dim_from_the_command_line(shipped_checkpoint, tmp_path, capsys):
+    """kdp-benchmark --ensemble-brake-dim: set on a kdp checkpoint, dropped with ensembling off,
+    refused for a policy without it and for a bad index, with the flag named."""
+    import argparse
+
+    actor = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDIM", 3, temporal_ensemble_brake_dim=1)
+    assert actor.policy.config.temporal_ensemble_brake_dim == 1
+    off = bm.load_policy_actor(str(shipped_checkpoint), "cpu", "DDIM", 3, temporal_ensemble_coeff=bm.ENSEMBLE_OFF)
+    assert off.policy.config.temporal_ensemble_brake_dim is None
+    assert (bm.brake_dim_arg("1"), bm.brake_dim_arg("off")) == (1, "off")
+    for bad in ("-1", "accel"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected an action index"):
+            bm.brake_dim_arg(bad)
+    assert bm.main(["--policy", str(shipped_checkpoint), "--scenarios", "Roundabout", "--episodes", "1",
+                    "--max-episode-steps", "3", "--noise-scheduler", "DDIM", "--num-inference-steps", "3",
+                    "--ensemble-brake-dim", "1", "--no-progress", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "results.json").read_text())["summary"]["Roundabout"]["episodes"] == 1
+    assert bm.main(["--policy", str(shipped_checkpoint), "--scenarios", "InRamp", "--episodes", "1",
+                    "--temporal-ensemble-coeff", "off", "--ensemble-brake-dim", "1", "--no-progress"]) == 2
+    assert "set temporal_ensemble_coeff too" in capsys.readouterr().err
+    assert bm.main(["--policy", str(shipped_checkpoint), "--scenarios", "InRamp", "--episodes", "1",
+                    "--ensemble-brake-dim", "2", "--no-progress"]) == 2
+    assert "temporal_ensemble_brake_dim=2 is outside the action" in capsys.readouterr().err
+
+
 def test_policy_actor_passes_each_envs_task_string(shipped_checkpoint, tmp_path):
     """The task routing design reads the task string at inference; kdp-benchmark (and kdp-analyze,
     DAgger recording) pass each env's, as lerobot-eval does. Without it such a checkpoint failed."""

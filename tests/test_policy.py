@@ -213,6 +213,10 @@ def test_config_saved_before_a_field_loads_as_it_was(tmp_path, missing):
         ({"masked_state_indices": [-1]}, r"masked_state_indices must be distinct integers >= 0"),
         ({"temporal_ensemble_coeff": 0.01, "n_action_steps": 2},
          r"temporal_ensemble_coeff=0.01 averages plans made at every step; it needs n_action_steps=1. Got 2"),
+        ({"temporal_ensemble_brake_dim": 1},
+         r"temporal_ensemble_brake_dim=1 acts on the ensemble of temporal ensembling; set temporal_ensemble_coeff too"),
+        ({"temporal_ensemble_coeff": 0.01, "temporal_ensemble_brake_dim": -1},
+         r"temporal_ensemble_brake_dim must be >= 0. Got -1"),
     ],
 )
 def test_config_validation_errors(kwargs, message):
@@ -982,3 +986,30 @@ def test_temporal_ensembling_executes_the_weighted_mean_of_the_running_plans():
     assert not torch.allclose(executed[1], plans[1][:, 0])  # the older plan pulls the action
     again, _ = run()  # reset() forgets the previous episode's plans
     torch.testing.assert_close(again[0], plans[0][:, 0], rtol=0, atol=1e-6)
+
+
+def test_ensemble_brake_dim_executes_the_newest_plans_lower_command():
+    """temporal_ensemble_brake_dim: that action dimension is min(ensemble, newest plan's first action);
+    the others stay the ensemble's, and the ensemble itself (what later steps average) is unchanged."""
+    torch.manual_seed(0)
+    cfg = dict(noise_scheduler_type="DDIM", num_inference_steps=4, temporal_ensemble_coeff=0.01)
+    ens = KDPPolicy(make_config(**cfg)).eval()
+    brake = KDPPolicy(make_config(**cfg, temporal_ensemble_brake_dim=1)).eval()
+    plain = KDPPolicy(make_config(noise_scheduler_type="DDIM", num_inference_steps=4)).eval()
+    brake.load_state_dict(ens.state_dict())
+    plain.load_state_dict(ens.state_dict())
+    lower = 0
+    for k in range(6):
+        obs = raw_observation(b=3, seed=k)
+        noise = torch.randn(3, 8, ACTION_DIM, generator=torch.Generator().manual_seed(k))
+        mean = ens.select_action(obs, noise=noise.clone())
+        got = brake.select_action(obs, noise=noise.clone())
+        plain.select_action(obs, noise=noise.clone())  # keeps the same observation history
+        newest = plain.predict_action_chunk(obs, noise=noise.clone())[:, 0]
+        torch.testing.assert_close(got[:, 0], mean[:, 0], rtol=0, atol=1e-6)
+        torch.testing.assert_close(got[:, 1], torch.minimum(mean[:, 1], newest[:, 1]), rtol=0, atol=1e-5)
+        lower += int((newest[:, 1] < mean[:, 1] - 1e-4).sum())
+    assert lower > 0  # the newest plan did brake harder somewhere, so the rule was exercised
+    features_cfg = make_config(**cfg, temporal_ensemble_brake_dim=ACTION_DIM)
+    with pytest.raises(ValueError, match=f"temporal_ensemble_brake_dim={ACTION_DIM} is outside the action"):
+        features_cfg.validate_features()

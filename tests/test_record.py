@@ -466,10 +466,11 @@ def test_expert_styles(tmp_path):
     from kdp_lerobot.dataset.card import card_text
     from kdp_lerobot.expert import EXPERT_STYLES, RuleExpert, expert_config
 
-    assert expert_config("default") == expert_config() and set(EXPERT_STYLES) == {"default", "smooth", "sighted"}
+    assert expert_config("default") == expert_config() and set(EXPERT_STYLES) == {"default", "smooth", "sighted", "planless"}
     smooth = expert_config("smooth")
     assert (smooth.max_acc, smooth.comfort_dec) == (1.0, 1.5)
     assert expert_config("sighted") == dataclasses.replace(smooth, sight_range=spec.LIDAR_RANGE)
+    assert expert_config("planless") == dataclasses.replace(expert_config("sighted"), unseen_plans=True)
     env = gym.make(spec.env_id("InRamp"), max_episode_steps=SHORT)  # it starts below its desired speed
     peaks = {}
     for style in EXPERT_STYLES:
@@ -484,9 +485,10 @@ def test_expert_styles(tmp_path):
         peaks[style] = max(throttle)
     env.close()
     assert peaks["smooth"] <= smooth.max_acc / spec.MAX_THROTTLE_ACC + 1e-6 < peaks["default"], peaks
-    with pytest.raises(ValueError, match="unknown expert style 'fast'; choose one of default, smooth, sighted"):
+    with pytest.raises(ValueError, match="unknown expert style 'fast'; choose one of default, smooth, sighted, planless"):
         rec.record(tmp_path / "never", expert_style="fast")
     assert not (tmp_path / "never").exists()
     card = card_text("local/x", rec.Summary(), seed=0, expert_style="smooth")
     assert "Expert style: `smooth` (`max_acc` 1, `comfort_dec` 1.5; the other parameters as in `ExpertConfig`)" in card
     assert "Expert style: `default`." in card_text("local/x", rec.Summary(), seed=0)
+    assert "`sight_range` 50, `unseen_plans` true;" in card_text("local/x", rec.Summary(), seed=0, expert_style="planless")

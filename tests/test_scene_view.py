@@ -12,6 +12,7 @@ import pytest
 import kdp_lerobot  # noqa: F401  (registers the envs)
 from kdp_lerobot import spec
 from kdp_lerobot.env import ENV_SPECS
+from kdp_lerobot.env.geometry import DS
 from kdp_lerobot.expert import RuleExpert
 
 ENV_IDS = sorted(ENV_SPECS)
@@ -205,4 +206,54 @@ def test_give_way_lists_its_cars_and_a_sight_range_ignores_the_farther_ones():
     assert t.ego_stop_distance(3.0, sight=far + 1.0) == stop == u.scene().stop_distance(3.0)
     assert t.ego_stop_distance(3.0, sight=far - 1.0) > stop
     assert expert_config("sighted").sight_range == spec.LIDAR_RANGE
+    env.close()
+
+
+def test_cars_whose_plans_do_not_show_are_given_way_to_as_if_on_the_conflicting_route():
+    """``Traffic.along`` maps where two routes run together; ``agents_like`` places the cars of other
+    routes there; with ``unseen_plans`` the ego gives way to a ring car that could pass its entry
+    although its route takes the exit before (the ``planless`` expert style)."""
+    from kdp_lerobot.expert import RuleExpert, expert_config
+
+    env = gym.make(spec.env_id("Roundabout"))
+    expert = RuleExpert(expert_config("sighted"))
+    env.reset(seed=0)
+    u = env.unwrapped
+    t = u.traffic
+    route_of = u.route_of
+    # on the ring, arm 3 -> exit 2 and arm 2 -> exit 2 share the middle lane from arm 3 to arm 0
+    a, b = route_of[3, 2], route_of[2, 2]
+    along = t.along(a, b)
+    shared = np.isfinite(along)
+    assert 0 < shared.sum() < len(along) and not shared[0] and not shared[-1]
+    i = int(np.flatnonzero(shared)[len(np.flatnonzero(shared)) // 2])
+    assert np.hypot(*(t.routes[b].position(along[i]) - t.routes[a].points[i])) < 0.5
+    same = t.along(a, a)
+    np.testing.assert_allclose(same, np.arange(len(same)) * DS, atol=DS)
+    # a planless ego gives way where the sighted one goes, to a car that only could be on the route
+    found = None
+    for seed in range(20):
+        env.reset(seed=seed)
+        for _ in range(500):
+            triggers: list = []
+            plain = t.ego_stop_distance(3.0, sight=spec.LIDAR_RANGE)
+            blind = t.ego_stop_distance(3.0, triggers, sight=spec.LIDAR_RANGE, unseen_plans=True)
+            assert blind <= plain  # it gives way to a superset of the agents
+            if blind < plain and triggers:
+                found = (plain, blind, triggers)
+                break
+            if any(env.step(expert.act(env))[2:4]):
+                break
+        if found:
+            break
+    assert found, "a planless ego gives way where the sighted one goes in some Roundabout episode"
+    plain, blind, triggers = found
+    assert u.scene().stop_distance(3.0, spec.LIDAR_RANGE, unseen_plans=True) == blind
+    like = {(r, round(s_o, 6)) for r in {r for r, _ in triggers}
+            for s_o, *_ in t.agents_like(r)}
+    assert all((r, round(s_o, 6)) in like for r, s_o in triggers)
+    # at least one trigger is a car of another route, placed where it would be on the trigger's route
+    assert any(not any(c.route == r and c.s == s_o for c in u.cars) for r, s_o in triggers)
+    cfg = expert_config("planless")
+    assert cfg.unseen_plans and cfg.sight_range == spec.LIDAR_RANGE and not expert_config("sighted").unseen_plans
     env.close()

@@ -42,7 +42,8 @@ def card_text(repo_id: str, summary, seed: int, noise: float = 0.0, dagger: dict
               expert_style: str = "default", lidar_doppler: bool = False) -> str:
     from kdp_lerobot.expert import EXPERT_STYLES
 
-    changed = ", ".join(f"`{k}` {v:g}" for k, v in EXPERT_STYLES[expert_style].items())
+    changed = ", ".join(f"`{k}` {str(v).lower() if isinstance(v, bool) else format(v, 'g')}"
+                        for k, v in EXPERT_STYLES[expert_style].items())
     style = f"`{expert_style}`" + (f" ({changed}; the other parameters as in `ExpertConfig`)" if changed else "")
     tasks = "\n".join(f"| {i} | {sc} | {spec.TASKS[sc]} |" for i, sc in enumerate(spec.SCENARIOS))
     return f"""---

@@ -150,13 +150,15 @@ class SceneView:
         return self._current().ego_leader()
 
     def stop_distance(self, gap_time: float = YIELD_GAP_TIME, sight: float = np.inf,
-                      triggers: list | None = None) -> float:
+                      triggers: list | None = None, unseen_plans: bool = False) -> float:
         """Distance from the ego's front bumper to where it must stop to give way under the traffic
         rules the background cars follow, if it wants ``gap_time`` s of margin between its exit from
         a conflict and the arrival of whoever has the right of way; ``inf``: nothing to yield to.
         ``sight`` (m): give way only to agents within that distance of the ego. ``triggers``, if
-        given, receives ``(route, s)`` of each agent given way to (``Traffic.yield_distance``)."""
-        return self._current().ego_stop_distance(gap_time, triggers, sight)
+        given, receives ``(route, s)`` of each agent given way to (``Traffic.yield_distance``).
+        ``unseen_plans``: give way also to the cars that could be on a conflicting route where they
+        are now, since their plans do not show (``Traffic.agents_like``)."""
+        return self._current().ego_stop_distance(gap_time, triggers, sight, unseen_plans)
 
     def recent_crash_partners(self, window: float) -> np.ndarray:
         """Indices into :attr:`cars` of the cars that crashed within ``window`` s of now (the cars

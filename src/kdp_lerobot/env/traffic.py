@@ -197,6 +197,7 @@ class Traffic:
         self.conflicts = find_conflicts(routes)
         self.views = conflict_views(routes, self.conflicts)
         self.keep_box_clear = keep_box_clear
+        self._along: dict[tuple[int, int], np.ndarray] = {}  # :meth:`along` per pair of routes
         # Bumped whenever the scene changes (reset, spawn, substep), so that a SceneView taken
         # earlier can tell that its queries would no longer describe the scene it shows.
         self.version = 0
@@ -282,9 +283,34 @@ class Traffic:
             out.append((self.ego.s, self.ego.speed, self.ego_ticket, True))
         return out
 
+    def along(self, route_a: int, route_b: int) -> np.ndarray:
+        """For every sample of ``route_a``: its arc length on ``route_b`` where the two run together
+        (within 0.5 m and 15 degrees of each other), else nan. Two cars there look alike to anyone
+        who cannot see where each is going. Computed once per pair."""
+        key = (route_a, route_b)
+        if key not in self._along:
+            a, b = self.routes[route_a], self.routes[route_b]
+            d2 = ((a.points[:, None, :] - b.points[None, :, :]) ** 2).sum(-1)
+            j = d2.argmin(axis=1)
+            same = (d2[np.arange(len(j)), j] < 0.25) & (np.cos(a.headings - b.headings[j]) > math.cos(math.radians(15)))
+            self._along[key] = np.where(same, j * DS, np.nan)
+        return self._along[key]
+
+    def agents_like(self, route: int):
+        """:meth:`agents_on`, plus every car of another route where that route runs along ``route``,
+        placed where it would be on ``route``: the agents that may follow ``route`` for all that a
+        driver who sees their positions, not their plans, can tell."""
+        out = self.agents_on(route)
+        for c in self.cars:
+            if c.route != route and c.crashed_at is None:
+                s_here = self.along(c.route, route)[self.routes[c.route].index(c.s)]
+                if np.isfinite(s_here):
+                    out.append((float(s_here), c.v, c.ticket, False))
+        return out
+
     def yield_distance(self, route: int, s: float, v: float, ticket: int, politeness: float = 0.0,
                        is_ego: bool = False, gap_time: float = YIELD_GAP_TIME,
-                       triggers: list | None = None, sight: float = np.inf) -> float:
+                       triggers: list | None = None, sight: float = np.inf, unseen_plans: bool = False) -> float:
         """Distance from the front bumper to where this agent must stop to give way (inf: go).
 
         The rules every car follows (the expert uses the same rules with a wider ``gap_time``):
@@ -295,6 +321,9 @@ class Traffic:
         agent given way to (one per conflict; what ``scripts/yield_visibility.py`` inspects).
         A finite ``sight`` (m, the ego only) ignores the agents whose place on their route lies
         farther than that from the ego, as a driver who sees only as far as its LiDAR would.
+        ``unseen_plans`` (the ego only) gives way also to the cars that, where they are now, could
+        be on the other route (:meth:`agents_like`), as a driver who cannot see which exit a car
+        will take.
         """
         box = self.keep_box_clear
         if box and self.in_junction(route, s):
@@ -313,7 +342,8 @@ class Traffic:
             if d < stopping_distance(v, 6.0):
                 continue  # committed: stopping is no longer possible (or already inside), so clear it
             t_clear = (cv.end_self - front + CAR_LENGTH + CLEAR_MARGIN) / max(v, 1.0)
-            for (s_o, v_o, tk_o, ego_o) in self.agents_on(cv.other):
+            agents = self.agents_like(cv.other) if unseen_plans and is_ego else self.agents_on(cv.other)
+            for (s_o, v_o, tk_o, ego_o) in agents:
                 if ego_o == is_ego and s_o == s:
                     continue
                 d_o = cv.s_other - (s_o + CAR_LENGTH / 2)
@@ -350,11 +380,11 @@ class Traffic:
         return float(gap[0]), float(v_lead[0])
 
     def ego_stop_distance(self, gap_time: float = YIELD_GAP_TIME, triggers: list | None = None,
-                          sight: float = np.inf) -> float:
+                          sight: float = np.inf, unseen_plans: bool = False) -> float:
         """:meth:`yield_distance` for the ego, with its ticket and a margin of ``gap_time``."""
         e = self.ego
         return self.yield_distance(e.route, e.s, e.speed, self.ego_ticket, is_ego=True, gap_time=gap_time,
-                                   triggers=triggers, sight=sight)
+                                   triggers=triggers, sight=sight, unseen_plans=unseen_plans)
 
     # ----------------------------------------------------------------------------- stepping
     def step(self, dt: float, now: float, lane_change) -> None:

@@ -170,15 +170,29 @@ def ensemble_coeff_arg(text: str) -> float | str:
         raise argparse.ArgumentTypeError(f"expected a number or 'off', got {text!r}") from None
 
 
+def brake_dim_arg(text: str) -> int | str:
+    """``--ensemble-brake-dim``: an action index (1, the accelerator, for the driving env), or ``off``."""
+    if text.strip().lower() in (ENSEMBLE_OFF, "none"):
+        return ENSEMBLE_OFF
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an action index or 'off', got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an action index >= 0, got {value}")
+    return value
+
+
 def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | None = None,
                       num_inference_steps: int | None = None, require_type: str | None = None,
                       sampler_noise: str | None = None, sampler_temperature: float | None = None,
                       temporal_ensemble_coeff: float | str | None = None,
-                      ddim_eta: float | None = None) -> PolicyActor:
+                      ddim_eta: float | None = None,
+                      temporal_ensemble_brake_dim: int | str | None = None) -> PolicyActor:
     """A checkpoint directory as an actor, with the sampler overrides the CLIs offer
-    (``sampler_noise``, ``sampler_temperature``, ``ddim_eta``: kdp only, see ``KDPConfig``;
-    ``temporal_ensemble_coeff``: kdp and act; :data:`ENSEMBLE_OFF` runs a checkpoint that sets it
-    without ensembling).
+    (``sampler_noise``, ``sampler_temperature``, ``ddim_eta``, ``temporal_ensemble_brake_dim``: kdp
+    only, see ``KDPConfig``; ``temporal_ensemble_coeff``: kdp and act; :data:`ENSEMBLE_OFF` runs a
+    checkpoint that sets it without ensembling, and without its brake dimension).
 
     Raises :class:`~kdp_lerobot.evaluation.checkpoint.CheckpointError` (a ``ValueError``) naming the
     problem when the folder is not a pretrained_model that fits the driving env.
@@ -199,6 +213,14 @@ def load_policy_actor(path: str, device: str = "cpu", noise_scheduler: str | Non
         if config["type"] not in ENSEMBLING_TYPES:  # by type: older kdp checkpoints lack the field
             raise ValueError(f"--temporal-ensemble-coeff: a {config['type']!r} policy has no temporal ensembling")
         overrides["temporal_ensemble_coeff"] = None if temporal_ensemble_coeff == ENSEMBLE_OFF else temporal_ensemble_coeff
+        if temporal_ensemble_coeff == ENSEMBLE_OFF and "temporal_ensemble_brake_dim" in config:
+            overrides["temporal_ensemble_brake_dim"] = None
+    if temporal_ensemble_brake_dim is not None:
+        if config["type"] != "kdp":
+            raise ValueError(f"--ensemble-brake-dim: a {config['type']!r} policy has no temporal_ensemble_brake_dim "
+                             "setting (kdp only)")
+        overrides["temporal_ensemble_brake_dim"] = (None if temporal_ensemble_brake_dim == ENSEMBLE_OFF
+                                                    else temporal_ensemble_brake_dim)
     for flag, key, value in (("--sampler-noise", "sampler_noise", sampler_noise),
                              ("--sampler-temperature", "sampler_temperature", sampler_temperature),
                              ("--ddim-eta", "ddim_eta", ddim_eta)):
@@ -357,6 +379,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="kdp, act: execute the weighted mean of the running plans' actions for this step "
                         "(ACT's temporal ensembling); 'off': without it, also where the checkpoint sets it "
                         "(default: the checkpoint's; the shipped KDP-small: 0.01)")
+    p.add_argument("--ensemble-brake-dim", type=brake_dim_arg, default=None, metavar="DIM|off",
+                   help="kdp, with ensembling: this action dimension executes the newest plan's command "
+                        "when it is lower than the ensemble's (1: the accelerator, so a brake is not "
+                        "averaged away; default: the checkpoint's, the shipped KDP-small: off)")
     p.add_argument("--out", default=None, help="directory for results.json and results.md")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -376,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
                                       sampler_noise=args.sampler_noise,
                                       sampler_temperature=args.sampler_temperature,
                                       temporal_ensemble_coeff=args.temporal_ensemble_coeff,
-                                      ddim_eta=args.ddim_eta)
+                                      ddim_eta=args.ddim_eta,
+                                      temporal_ensemble_brake_dim=args.ensemble_brake_dim)
         result = benchmark(actor, scenarios, args.episodes, args.seed, args.batch_envs, not args.no_progress,
                            args.max_episode_steps)
     except ValueError as err:

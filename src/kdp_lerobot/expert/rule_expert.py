@@ -33,6 +33,7 @@ class ExpertConfig:
     lookahead_min: float = 5.0  # m, pure pursuit
     lookahead_gain: float = 0.6  # s, pure-pursuit look-ahead grows with speed
     sight_range: float = float("inf")  # m: give way only to cars this close (the LiDAR's 50 m: what the policy sees)
+    unseen_plans: bool = False  # give way to every car that could be on a conflicting route where it is now
 
 
 #: Named driving styles (``kdp-record --expert-style``, ``scripts/bench_expert.py --style``): the
@@ -41,11 +42,14 @@ class ExpertConfig:
 #: paper reports as comfort; docs/expert.md has its closed-loop results. ``sighted`` is ``smooth``
 #: giving way only to cars within the LiDAR's range of the ego, so that its yielding depends on
 #: nothing the policy's observation cannot show from afar (docs/results.md, "Can the policy see
-#: what its teacher yields to?").
-EXPERT_STYLES: dict[str, dict[str, float]] = {
+#: what its teacher yields to?"). ``planless`` is ``sighted`` that also gives way to every car that
+#: could, where it is now, be on a conflicting route (a ring car that may take the next exit or pass
+#: the ego's entry), since no observation shows which exit a car will take.
+EXPERT_STYLES: dict[str, dict[str, float | bool]] = {
     "default": {},
     "smooth": {"max_acc": 1.0, "comfort_dec": 1.5},
     "sighted": {"max_acc": 1.0, "comfort_dec": 1.5, "sight_range": spec.LIDAR_RANGE},
+    "planless": {"max_acc": 1.0, "comfort_dec": 1.5, "sight_range": spec.LIDAR_RANGE, "unseen_plans": True},
 }
 
 
@@ -102,7 +106,7 @@ class RuleExpert:
         e, cfg = scene.ego, self.config
         params = DriverParams(self.target_speed(scene), cfg.time_gap, cfg.max_acc, cfg.comfort_dec, cfg.min_gap, 0.0)
         gap, v_lead = scene.leader()
-        stop = scene.stop_distance(cfg.yield_gap_time, cfg.sight_range, triggers)
+        stop = scene.stop_distance(cfg.yield_gap_time, cfg.sight_range, triggers, cfg.unseen_plans)
         acc_stop = idm_acceleration(e.speed, max(stop, 0.0), 0.0, params) if np.isfinite(stop) else np.inf
         return idm_acceleration(e.speed, gap, v_lead, params), acc_stop
 

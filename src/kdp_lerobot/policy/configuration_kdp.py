@@ -270,6 +270,12 @@ class KDPConfig(PreTrainedConfig):
     #: in a row to flip. None: execute the newest plan's first action (the paper's). Needs
     #: n_action_steps=1.
     temporal_ensemble_coeff: float | None = None
+    #: With temporal ensembling: the action dimension whose newest command replaces the ensemble's
+    #: whenever it is lower. For the driving env, 1 (the accelerator a2, a brake below 0): the
+    #: ensemble averages a new plan's brake with older plans made before the hazard was in view, so
+    #: it would brake at full strength only several decisions later. None: the ensemble for every
+    #: dimension (ACT's). Needs ``temporal_ensemble_coeff``.
+    temporal_ensemble_brake_dim: int | None = None
 
     # ----------------------------------------------------------------------------------------------
     # Loss.
@@ -428,6 +434,14 @@ class KDPConfig(PreTrainedConfig):
                 f"temporal_ensemble_coeff={self.temporal_ensemble_coeff} averages plans made at every step; "
                 f"it needs n_action_steps=1. Got {self.n_action_steps}."
             )
+        if self.temporal_ensemble_brake_dim is not None:
+            if self.temporal_ensemble_coeff is None:
+                raise ValueError(
+                    f"temporal_ensemble_brake_dim={self.temporal_ensemble_brake_dim} acts on the ensemble of "
+                    "temporal ensembling; set temporal_ensemble_coeff too"
+                )
+            if self.temporal_ensemble_brake_dim < 0:
+                raise ValueError(f"temporal_ensemble_brake_dim must be >= 0. Got {self.temporal_ensemble_brake_dim}.")
         if self.clip_sample and self.clip_sample_range <= 0:
             raise ValueError(f"clip_sample_range must be > 0. Got {self.clip_sample_range}.")
         if self.drop_n_last_frames < 0:
@@ -497,6 +511,10 @@ class KDPConfig(PreTrainedConfig):
     def validate_features(self) -> None:
         validate_low_dim_features(self, "KDP")
         self._resolve_lidar_encoder()
+        brake_dim = self.temporal_ensemble_brake_dim
+        if brake_dim is not None and self.action_feature is not None and brake_dim >= self.action_feature.shape[0]:
+            raise ValueError(f"temporal_ensemble_brake_dim={brake_dim} is outside the action "
+                             f"({self.action_feature.shape[0]} values).")
         if self.masked_state_indices:
             state = self.robot_state_feature
             if state is None:

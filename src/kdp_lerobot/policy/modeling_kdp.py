@@ -318,7 +318,9 @@ class KDPPolicy(PreTrainedPolicy):
         ``router_input="task"`` also needs ``batch["task"]`` (LeRobot passes the env's task string).
         With ``sampler_noise="episode"`` every decision until ``reset()`` replays the draws that
         ``generator`` (or torch's global generator) gave the first one. With
-        ``temporal_ensemble_coeff`` every call samples a whole plan and returns the ensembled action.
+        ``temporal_ensemble_coeff`` every call samples a whole plan and returns the ensembled action
+        (with ``temporal_ensemble_brake_dim``, that dimension the lower of the ensemble's and the newest
+        plan's).
         """
         task = self._task_keys(batch)
         batch = {k: batch[k] for k in self.model.obs_keys}
@@ -329,7 +331,11 @@ class KDPPolicy(PreTrainedPolicy):
             if self._ensembler is not None:
                 plan = self.predict_action_chunk({**batch, **task}, noise=noise, generator=generator,
                                                  n_actions=self.model.plan_length)
-                return self._ensembler.update(plan)
+                action = self._ensembler.update(plan).clone()
+                brake_dim = self.config.temporal_ensemble_brake_dim
+                if brake_dim is not None:  # a brake the newest plan asks for is executed at once
+                    action[:, brake_dim] = torch.minimum(action[:, brake_dim], plan[:, 0, brake_dim])
+                return action
             actions = self.predict_action_chunk({**batch, **task}, noise=noise, generator=generator)
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()
