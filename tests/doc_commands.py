@@ -89,6 +89,9 @@ RULES: tuple[Rule, ...] = (
          "`for seed in A` (one seed)"),
     Rule(r"(for run in )([^\s;]+)(?: [^\s;]+)+", r"\g<1>\g<2>", "a loop over trained runs `for run in A B C`",
          "`for run in A` (one run: the others differ only in the folder they read; no later command may read their outputs)"),
+    Rule(r"(for style in )([^\s;]+)(?: [^\s;]+)+", r"\g<1>\g<2>", "a loop over expert styles `for style in A B`",
+         "`for style in A` (one style: the others differ only in `--expert-style` and their folders; a later "
+         "command reads their outputs only inside the same loop)"),
     Rule(r"(for step in )([^\s;]+)(?: [^\s;]+)+", r"\g<1>\g<2>", "a loop over checkpoints `for step in A B C`",
          "`for step in A` (one checkpoint)"),
     Rule(r"(--seconds )([\d.]+)", r"\g<1>0.2", "`--seconds S`", "`--seconds 0.2`"),
