@@ -237,7 +237,8 @@ def phase(cmd: DocCommand) -> int:
     t = cmd.text
     if cmd.kind == "shell" and t.startswith("bash scripts/setup_venv.sh"):
         return 0
-    if cmd.kind == "shell" and re.match(r"^\S*kdp-record\b", t):
+    # a recording, or a loop of recordings (e.g. over expert styles): the recorder needs the real limits
+    if cmd.kind == "shell" and re.match(r"^(for [^\n]*?\bdo\b\s*)*\S*kdp-record\b", t):
         return 1
     if cmd.kind == "shell" and re.match(r"^\S*(kdp-train|lerobot-train)\b", t):
         return 2

@@ -322,6 +322,10 @@ def test_command_paths_and_prerequisites():
     assert dc.writes(pick) == {"outputs/t/checkpoints/best", "outputs/t/selection"}
     assert dc.reads(pick) == {"outputs/t"}
     assert dc.prerequisites([record, train, pick, best]) == [set(), {0}, {0, 1}, {0, 1, 2}]
+    styles = dc.DocCommand("x.md:9", "shell", "for style in a b; do .venv/bin/kdp-record --root outputs/d_${style} "
+                           "--repo-id local/d_${style} --expert-style ${style}; done")
+    assert dc.phase(styles) == dc.phase(record) == 1 and dc.phase(train) == 2  # recordings run with the real limits
+    assert dc.writes(styles) == {"outputs/d_a"}  # the shrunk loop records its first style only
 
 
 def test_every_output_a_command_reads_is_written_before_it():
