@@ -54,7 +54,6 @@ def trace(args) -> None:
     env = make_env(spec.env_id(args.scenario), actor)
     actor.reset([args.seed])
     obs, _ = env.reset(seed=args.seed)
-    policy = actor.policy
     print(f"{args.policy} in {args.scenario}, seed {args.seed}\n")
     traffic = env.unwrapped.traffic
     if args.cars:
@@ -79,7 +78,7 @@ def trace(args) -> None:
         pairs["no leader" if np.isinf(gap) else "a leader"].append((action[1], label[1]))
         if scene.ego.s >= args.from_s and step % args.every == 0:
             if args.samples:  # the queues hold this decision's history: draw fresh plans from it
-                a2 = fresh_samples(actor, policy, args.samples, seed=args.seed * 1000 + step)
+                a2 = fresh_samples(actor, args.samples, seed=args.seed * 1000 + step)
                 q = np.percentile(a2, [10, 50, 90])
                 row += f" {q[0]:+.2f}, {q[1]:+.2f}, {q[2]:+.2f}, {(a2 > 0.05).mean():.2f} |"
             print(row + cars)
@@ -101,13 +100,14 @@ def trace(args) -> None:
     env.close()
 
 
-def fresh_samples(actor, policy, k: int, seed: int) -> np.ndarray:
+def fresh_samples(actor, k: int, seed: int) -> np.ndarray:
     """The first a2 of ``k`` plans sampled from the observation history in the policy's queues."""
     import torch
 
     generators = [torch.Generator().manual_seed(seed * 100 + i) for i in range(k)]
     with torch.inference_mode():
-        plans = torch.cat([policy.predict_action_chunk({}, generator=[g], n_actions=1)[:, 0] for g in generators])
+        plans = torch.cat([actor.policy.predict_action_chunk({}, generator=[g], n_actions=1)[:, 0]
+                           for g in generators])
         return actor.post(plans).numpy()[:, 1]
 
 
@@ -122,19 +122,32 @@ def nearby_cars(traffic, ego_pos, radius: float) -> str:
     return "; ".join(out) or "-"
 
 
-def label_stats(root: str, standing_speed: float = 0.5) -> None:
+def read_frames(root: str, lidar: bool = False) -> dict[str, np.ndarray]:
+    """Every frame of a LeRobot v3.0 dataset: ``state``, ``a2`` (the accelerator label), ``episode``,
+    ``scenario`` (index into ``spec.SCENARIOS``), and with ``lidar`` also ``lidar``."""
     import pyarrow.parquet as pq
 
     files = sorted(glob.glob(str(Path(root) / "data" / "*" / "*.parquet")))
     if not files:
         raise SystemExit(f"braking_probe: no data/*/*.parquet under {root} (a LeRobot v3.0 dataset root?)")
+    columns = ["action", "observation.state", "episode_index", "scenario_index"]
+    columns += ["observation.environment_state"] if lidar else []
     # one thread: pyarrow's reader threads can abort the interpreter at exit in a short script
-    tables = [pq.read_table(f, columns=["action", "observation.state", "scenario_index"], use_threads=False)
-              for f in files]
-    a2 = np.concatenate([np.asarray(t.column("action").to_pylist(), dtype=np.float32)[:, 1] for t in tables])
-    speed = spec.ego_speed(np.concatenate(
-        [np.asarray(t.column("observation.state").to_pylist(), dtype=np.float32) for t in tables]))
-    k = np.concatenate([np.asarray(t.column("scenario_index").to_pylist()).astype(int).ravel() for t in tables])
+    tables = [pq.read_table(f, columns=columns, use_threads=False) for f in files]
+
+    def column(name, dtype=np.float32):
+        return np.concatenate([np.asarray(t.column(name).to_pylist(), dtype=dtype) for t in tables])
+
+    frames = {"state": column("observation.state"), "a2": column("action")[:, 1],
+              "episode": column("episode_index", np.int64), "scenario": column("scenario_index", np.int64).ravel()}
+    if lidar:
+        frames["lidar"] = column("observation.environment_state")
+    return frames
+
+
+def label_stats(root: str, frames: dict[str, np.ndarray], standing_speed: float = 0.5) -> None:
+    a2, k = frames["a2"], frames["scenario"]
+    speed = spec.ego_speed(frames["state"])
     print(f"{root}: labels that brake hard\n")
     print(f"| scenario | frames | a2 < -0.5 | a2 < -0.9 | a2 < -0.5 frames | of them standing (< {standing_speed:g} m/s) |")
     print("|---|---|---|---|---|---|")
@@ -157,25 +170,15 @@ def label_stats(root: str, standing_speed: float = 0.5) -> None:
             print(f"| {scenario} | {int(m.sum())} | " + " | ".join(str(int(c)) for c in counts) + " |")
 
 
-def standing_test(args) -> None:
+def standing_test(args, frames: dict[str, np.ndarray]) -> None:
     """The policy's first a2 at recorded standing frames whose label holds or starts the ego."""
-    import pyarrow.parquet as pq
     import torch
 
     from kdp_lerobot.evaluation.benchmark import load_policy_actor
 
     torch.set_num_threads(args.threads)
-    files = sorted(glob.glob(str(Path(args.dataset_root) / "data" / "*" / "*.parquet")))
-    cols = ["observation.state", "observation.environment_state", "action", "episode_index", "scenario_index"]
-    tables = [pq.read_table(f, columns=cols, use_threads=False) for f in files]
-
-    def column(name):
-        return np.concatenate([np.asarray(t.column(name).to_pylist(), dtype=np.float32) for t in tables])
-
-    state, lidar, a2 = column("observation.state"), column("observation.environment_state"), column("action")[:, 1]
-    episode = np.concatenate([t.column("episode_index").to_numpy() for t in tables])
-    k = np.concatenate([np.asarray(t.column("scenario_index").to_pylist()).astype(int).ravel() for t in tables])
-    ok = (k == spec.SCENARIOS.index(args.scenario)) & (spec.ego_speed(state) < args.standing_speed)
+    state, lidar, a2, episode = frames["state"], frames["lidar"], frames["a2"], frames["episode"]
+    ok = (frames["scenario"] == spec.SCENARIOS.index(args.scenario)) & (spec.ego_speed(state) < args.standing_speed)
     ok[0] = False
     ok[1:] &= episode[1:] == episode[:-1]  # the frame before is of the same episode
     actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps)
@@ -238,9 +241,10 @@ def main() -> None:
     if not args.policy and not args.dataset_root:
         p.error("give --policy (trace an episode) or --dataset-root (label statistics)")
     if args.dataset_root:
-        label_stats(args.dataset_root, args.standing_speed)
+        frames = read_frames(args.dataset_root, lidar=bool(args.policy))  # read once for both tables
+        label_stats(args.dataset_root, frames, args.standing_speed)
         if args.policy:
-            standing_test(args)
+            standing_test(args, frames)
     elif args.policy:
         trace(args)
 

@@ -45,11 +45,13 @@ class ExpertConfig:
 #: what its teacher yields to?"). ``planless`` is ``sighted`` that also gives way to every car that
 #: could, where it is now, be on a conflicting route (a ring car that may take the next exit or pass
 #: the ego's entry), since no observation shows which exit a car will take.
+_SMOOTH = {"max_acc": 1.0, "comfort_dec": 1.5}
+_SIGHTED = {**_SMOOTH, "sight_range": spec.LIDAR_RANGE}
 EXPERT_STYLES: dict[str, dict[str, float | bool]] = {
     "default": {},
-    "smooth": {"max_acc": 1.0, "comfort_dec": 1.5},
-    "sighted": {"max_acc": 1.0, "comfort_dec": 1.5, "sight_range": spec.LIDAR_RANGE},
-    "planless": {"max_acc": 1.0, "comfort_dec": 1.5, "sight_range": spec.LIDAR_RANGE, "unseen_plans": True},
+    "smooth": _SMOOTH,
+    "sighted": _SIGHTED,
+    "planless": {**_SIGHTED, "unseen_plans": True},
 }
 
 

@@ -331,9 +331,10 @@ class KDPPolicy(PreTrainedPolicy):
             if self._ensembler is not None:
                 plan = self.predict_action_chunk({**batch, **task}, noise=noise, generator=generator,
                                                  n_actions=self.model.plan_length)
-                action = self._ensembler.update(plan).clone()
+                action = self._ensembler.update(plan)
                 brake_dim = self.config.temporal_ensemble_brake_dim
                 if brake_dim is not None:  # a brake the newest plan asks for is executed at once
+                    action = action.clone()  # a view of the ensembler's buffer
                     action[:, brake_dim] = torch.minimum(action[:, brake_dim], plan[:, 0, brake_dim])
                 return action
             actions = self.predict_action_chunk({**batch, **task}, noise=noise, generator=generator)
