@@ -80,6 +80,8 @@ VARIANTS = [
     {"shared_expert_hidden_dim": 128, "expert_hidden_dim": 64},  # a shared expert wider than the routed ones
     {"shared_expert_hidden_dim": 24, "router_input": "token"},  # ... and narrower
     {"shared_expert_hidden_dim": 40, "router_input": "token+scene", "n_experts": 4, "top_k": 1},
+    {"decision_loss_weight": 0.5},  # the go-or-wait head: trained only
+    {"decision_loss_weight": 0.5, "decision_conditioning": True},  # its start embedding, added in torch
 ]
 
 

@@ -1013,3 +1013,70 @@ def test_ensemble_brake_dim_executes_the_newest_plans_lower_command():
     features_cfg = make_config(**cfg, temporal_ensemble_brake_dim=ACTION_DIM)
     with pytest.raises(ValueError, match=f"temporal_ensemble_brake_dim={ACTION_DIM} is outside the action"):
         features_cfg.validate_features()
+
+
+def test_decision_loss_reads_only_labelled_samples_and_needs_kdp_trains_labels():
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="decision_loss_weight must be a finite weight >= 0"):
+            make_config(decision_loss_weight=bad)
+    assert KDPPolicy(make_config()).model.denoiser.decision_head is None, "off by default: no head, older checkpoints load"
+    torch.manual_seed(0)
+    policy = KDPPolicy(make_config(decision_loss_weight=0.5))
+    batch = training_batch(policy.config)
+    with pytest.raises(ValueError, match="needs the go-or-wait labels of the batch key 'decision', which kdp-train adds"):
+        policy.forward(batch)
+    n = batch["action"].shape[0]
+
+    def loss_of(label):
+        torch.manual_seed(1)  # the same diffusion noise and timesteps for every label
+        return policy.forward({**batch, "decision": torch.tensor(label, dtype=torch.float32)})
+
+    none = [-1.0] * n
+    loss, metrics = loss_of(none)
+    assert metrics["decision_loss"] == 0.0, "samples without a decision (-1) add nothing"
+    base = loss.item()
+    go = [1.0] + none[1:]
+    loss, metrics = loss_of(go)
+    assert metrics["decision_loss"] > 0 and loss.item() == pytest.approx(base + 0.5 * metrics["decision_loss"], rel=1e-5)
+    policy.zero_grad()
+    loss.backward()
+    assert policy.model.denoiser.decision_head.weight.grad.abs().sum() > 0
+    assert policy.model.denoiser.cond_encoder[0].weight.grad.abs().sum() > 0, "the head shapes the observation tokens"
+    wait = [0.0] + none[1:]
+    assert loss_of(wait)[1]["decision_loss"] != pytest.approx(metrics["decision_loss"]), "the label enters the loss"
+
+
+def test_decision_conditioning_tells_the_denoiser_the_teachers_start_in_training_and_the_heads_at_inference():
+    with pytest.raises(ValueError, match="decision_conditioning needs decision_loss_weight > 0"):
+        make_config(decision_conditioning=True)
+    torch.manual_seed(0)
+    policy = KDPPolicy(make_config(decision_loss_weight=0.5, decision_conditioning=True,
+                                   num_inference_steps=4, noise_scheduler_type="DDIM"))
+    batch = training_batch(policy.config)
+    n = batch["action"].shape[0]
+
+    def metrics_of(label):
+        torch.manual_seed(1)
+        return policy.forward({**batch, "decision": torch.tensor(label, dtype=torch.float32)})[1]
+
+    none, hold = metrics_of([-1.0] * n), metrics_of([0.0] * n)
+    start = metrics_of([1.0] + [-1.0] * (n - 1))
+    assert none["denoise_loss"] == hold["denoise_loss"] != start["denoise_loss"], \
+        "only a start label changes what the denoiser reads"
+    assert none["decision_loss"] > 0 and none["decision_loss"] == pytest.approx(hold["decision_loss"]), \
+        "with conditioning the head learns start against every other frame, the unlabelled ones too"
+    policy.eval()
+    obs = policy.model.build_obs(batch)
+    head = policy.model.denoiser.decision_head
+    plans = {}
+    for bias in (-10.0, 10.0):  # the head says wait, then start, for every sample
+        with torch.no_grad():
+            head.weight.zero_()
+            head.bias.fill_(bias)
+        plans[bias] = policy.model.generate_actions(
+            {k: batch[k] for k in ("observation.state", "observation.environment_state")},
+            generator=torch.Generator().manual_seed(2))
+        tokens = policy.model.denoiser.encode_obs(obs)
+        expected = tokens + float(bias > 0) * policy.model.denoiser.start_emb
+        torch.testing.assert_close(policy.model.denoiser.condition(tokens), expected)
+    assert not torch.allclose(plans[-10.0], plans[10.0]), "the head's decision reaches the plan"

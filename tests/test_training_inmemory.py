@@ -601,3 +601,48 @@ def test_hold_brake_history_reads_minus_one_for_held_commands_of_the_same_episod
     assert torch.equal(out[:, others], state[:, others]), "only the past accelerator commands change"
     with pytest.raises(ValueError, match="--hold-brake must lie"):
         held_brake_history(state, ep, 0.0)
+
+
+def test_decision_labels_mark_the_starts_and_holds_of_a_standing_ego():
+    from kdp_lerobot import spec
+    from kdp_lerobot.training.inmemory import decision_labels
+
+    _, cols = load_columns(REPO, SAMPLE)
+    action, state = cols["action"], cols["observation.state"]
+    label = decision_labels(action, state)
+    standing, a2 = spec.ego_speed(state) < 0.5, action[:, 1]
+    assert torch.equal(label == 1, standing & (a2 >= 0.15))
+    assert torch.equal(label == 0, standing & (a2 <= 0))
+    assert torch.equal(label == -1, ~standing | ((a2 > 0) & (a2 < 0.15))), "a moving ego and a creep are no decision"
+    assert (label == 1).any() and (label == 0).any(), "the sample data stands both holding and starting"
+
+
+def test_decision_loss_trains_its_head_from_kdp_trains_labels_and_is_recorded(tmp_path, one_thread):
+    import json
+
+    from kdp_lerobot.training import inmemory
+
+    seen = []
+    original = inmemory.WindowSampler.batch
+    inmemory.WindowSampler.batch = lambda self, *a, **k: (seen.append(out := original(self, *a, **k)), out)[1]
+    run = tmp_path / "run"
+    try:
+        assert _tiny(run, "--hold-brake", "0.5", steps=3, policy=[*TINY, "decision_loss_weight=0.5"]) == 0
+    finally:
+        inmemory.WindowSampler.batch = original
+    ckpt = run / "checkpoints" / "last" / "pretrained_model"
+    rec = json.loads((ckpt / "kdp_train.json").read_text())
+    _, cols = load_columns(REPO, SAMPLE)
+    expected = inmemory.decision_labels(cols["action"], cols["observation.state"])
+    assert rec["decision_frames"] == {"start": int((expected == 1).sum()), "hold": int((expected == 0).sum())}, \
+        "the labels come from the recorded actions, before --hold-brake turns the holds into -1"
+    assert all(torch.equal(b["decision"], expected[b["index"]]) for b in seen), "each sample carries its frame's label"
+    log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(e["decision_loss"]) and e["decision_loss"] >= 0 for e in log)
+    weights = _weights(ckpt / "model.safetensors")
+    assert {"model.denoiser.decision_head.weight", "model.denoiser.decision_head.bias"} <= set(weights)
+    from kdp_lerobot.evaluation.benchmark import PolicyActor
+
+    actor = PolicyActor(str(ckpt))  # loads with its head, and drives without it
+    obs = {"agent_pos": np.zeros(24, np.float32), "environment_state": np.ones(240, np.float32)}
+    assert np.all(np.isfinite(actor.act([None], [obs])))

@@ -109,6 +109,9 @@ def env_state_names(lidar_doppler: bool = False) -> list[str]:
 
 
 ACTION_NAMES: list[str] = ["steer", "accel"]
+#: The training batch key of the go-or-wait labels at a standing ego (1 start, 0 hold, -1 none) that
+#: ``kdp-train`` adds for ``KDPConfig.decision_loss_weight`` (not a dataset feature).
+DECISION_KEY = "decision"
 ACTION_DOC = (
     f"a1 in [-1, 1]: steering angle = {MAX_STEERING_DEG:g} deg * a1 (positive turns left). "
     f"a2 in [-1, 1]: throttle = max(0, a2) gives up to +{MAX_THROTTLE_ACC:g} m/s^2, "

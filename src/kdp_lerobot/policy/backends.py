@@ -122,7 +122,7 @@ class ModuleBackend:
                 category: Tensor | None = None) -> ModuleDecision:
         net = self.net
         with torch.no_grad(), eval_mode(net):
-            obs_tok = net.encode_obs(obs)
+            obs_tok = net.condition(net.encode_obs(obs))
             time_tok = net.encode_time(torch.tensor(coef.timesteps, device=obs.device))
         return ModuleDecision(net, obs_tok, time_tok, _capture_buffer(net, obs) if capture else None, category)
 
@@ -210,7 +210,7 @@ class NativeBackend:
             if coef.timesteps not in self._time:
                 time_tok = net.encode_time(torch.tensor(coef.timesteps)).contiguous()
                 self._time[coef.timesteps] = time_tok, self._kernels[b].time_memory(time_tok)
-            obs_tok = net.encode_obs(obs).contiguous()
+            obs_tok = net.condition(net.encode_obs(obs)).contiguous()
             scene_logits = None
             if native.routes_by_scene(net.config):  # once per decision: [L, B, N], per layer's router
                 scene = net.scene_encoding(obs_tok)

@@ -8,6 +8,7 @@ side by side with these exact names.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -282,6 +283,21 @@ class KDPConfig(PreTrainedConfig):
     # ----------------------------------------------------------------------------------------------
     #: Mask the denoising loss on copy-padded actions at episode ends (needs ``action_is_pad``).
     do_mask_loss_for_padding: bool = False
+    #: Weight of an auxiliary go-or-wait loss (0: off, and no head). A linear head on the scene
+    #: encoding (the mean of the observation tokens) predicts, where the recorded ego stands, whether
+    #: its label starts it or holds it (binary cross-entropy on the batch key ``decision`` that
+    #: ``kdp-train`` adds: 1 start, 0 hold, -1 no decision; lerobot-train's batches lack it). The
+    #: denoising loss barely tells the two labels apart (about 0.3 apart in a2, two numbers of a
+    #: 16-number plan); a classifier's loss does. The head shapes the observation tokens that every
+    #: layer and a scene router read, and is unused at inference.
+    decision_loss_weight: float = 0.0
+    #: With ``decision_loss_weight``: the denoiser is told the decision. Training adds a learned
+    #: "start" embedding to the observation tokens of the samples whose label starts a standing ego;
+    #: inference adds it where the go-or-wait head's logit is >= 0. The head then learns "start"
+    #: against every other frame (moving ones included), not only against the holds. Whether to go,
+    #: which the sampler otherwise draws anew at each decision from a distribution that holds both,
+    #: becomes the classifier's choice; the plan itself stays the diffusion model's.
+    decision_conditioning: bool = False
 
     # ----------------------------------------------------------------------------------------------
     # Training presets (used by lerobot-train unless --use_policy_training_preset=false). The batch
@@ -442,6 +458,10 @@ class KDPConfig(PreTrainedConfig):
                 )
             if self.temporal_ensemble_brake_dim < 0:
                 raise ValueError(f"temporal_ensemble_brake_dim must be >= 0. Got {self.temporal_ensemble_brake_dim}.")
+        if not (self.decision_loss_weight >= 0 and math.isfinite(self.decision_loss_weight)):
+            raise ValueError(f"decision_loss_weight must be a finite weight >= 0 (0 = off). Got {self.decision_loss_weight}.")
+        if self.decision_conditioning and self.decision_loss_weight == 0:
+            raise ValueError("decision_conditioning needs decision_loss_weight > 0 (the head whose decision it reads)")
         if self.clip_sample and self.clip_sample_range <= 0:
             raise ValueError(f"clip_sample_range must be > 0. Got {self.clip_sample_range}.")
         if self.drop_n_last_frames < 0:

@@ -154,9 +154,15 @@ class KDPDenoiser(nn.Module):
         self.layers = nn.ModuleList(DecoderLayer(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, action_dim)
+        # The go-or-wait head on the scene encoding (decision_loss_weight > 0), and with
+        # decision_conditioning the embedding its "start" adds to the observation tokens.
+        self.decision_head = nn.Linear(d, 1) if config.decision_loss_weight > 0 else None
+        self.start_emb = nn.Parameter(torch.zeros(d)) if config.decision_conditioning else None
         self.apply(self._init_weights)
         nn.init.normal_(self.pos_emb, std=0.02)
         nn.init.normal_(self.cond_pos_emb, std=0.02)
+        if self.start_emb is not None:
+            nn.init.normal_(self.start_emb, std=0.02)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -193,6 +199,20 @@ class KDPDenoiser(nn.Module):
         tok = tok + self.cond_pos_emb[:, 1:]
         return self.cond_encoder(self.drop(tok))
 
+    def decision_logit(self, obs_tokens: Tensor) -> Tensor:
+        """The go-or-wait head's logit that the label starts a standing ego: [B, n_obs, d] -> [B]."""
+        return self.decision_head(self.scene_encoding(obs_tokens))[:, 0]
+
+    def condition(self, obs_tokens: Tensor, start: Tensor | None = None) -> Tensor:
+        """With ``decision_conditioning``: the observation tokens with the start embedding added
+        where ``start`` [B] is 1 (training: the label), or where the head's logit is >= 0 when
+        ``start`` is None (inference). Without it, the tokens as they are."""
+        if self.start_emb is None:
+            return obs_tokens
+        if start is None:
+            start = self.decision_logit(obs_tokens) >= 0
+        return obs_tokens + start.to(obs_tokens.dtype)[:, None, None] * self.start_emb
+
     @staticmethod
     def scene_encoding(obs_tokens: Tensor) -> Tensor:
         """The scene encoding the ``"scene"`` / ``"token+scene"`` routers read: the mean of the
@@ -208,7 +228,7 @@ class KDPDenoiser(nn.Module):
         leading shape [B, H] ([B] for ``router_input="scene"``). ``category`` [B]: the knowledge
         category of each sample (``router_input="task"`` only).
         """
-        return self.denoise(sample, self.encode_time(timesteps), self.encode_obs(obs), category)
+        return self.denoise(sample, self.encode_time(timesteps), self.condition(self.encode_obs(obs)), category)
 
     def denoise(
         self, sample: Tensor, time_tokens: Tensor, obs_tokens: Tensor, category: Tensor | None = None

@@ -24,6 +24,8 @@ from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
+from kdp_lerobot.spec import DECISION_KEY
+
 from .capture import RoutingRecorder
 from .configuration_kdp import KDPConfig, saved_config_dict, upgrade_saved_config
 from .backends import Inference
@@ -105,7 +107,17 @@ class KDPModel(nn.Module):
         )
         noisy = self.noise_scheduler.add_noise(actions, eps, timesteps)
         category = cfg.category_indices(batch, actions.shape[0], actions.device)  # "task" design only
-        pred, routing = self.denoiser(noisy, timesteps, obs, category)
+        time_tokens = self.denoiser.encode_time(timesteps)  # the order of KDPDenoiser.forward
+        obs_tokens = self.denoiser.encode_obs(obs)
+        decision = None
+        if self.denoiser.decision_head is not None:
+            label = self.decision_labels(batch, obs_tokens)
+            decision = self.decision_loss(label, obs_tokens)
+            # decision_conditioning: the denoiser is told the teacher's decision (the head's at inference)
+            obs_tokens_in = self.denoiser.condition(obs_tokens, label == 1)
+        else:
+            obs_tokens_in = obs_tokens
+        pred, routing = self.denoiser.denoise(noisy, time_tokens, obs_tokens_in, category)
         target = eps if cfg.prediction_type == "epsilon" else actions
 
         err = F.mse_loss(pred, target, reduction="none")
@@ -124,8 +136,32 @@ class KDPModel(nn.Module):
             terms = routing_terms(routing, batch.get(cfg.knowledge_key))
             aux = cfg.lambda_balance * terms["balance_loss"] - cfg.gamma_mi * terms["mi"]
             metrics.update(routing_metrics(terms, routing))
+        if decision is not None:
+            aux = aux + cfg.decision_loss_weight * decision
+            metrics["decision_loss"] = decision.item()
         loss = per_sample + aux if reduction == "none" else denoise + aux
         return loss, metrics
+
+    def decision_labels(self, batch: dict[str, Tensor], obs_tokens: Tensor) -> Tensor:
+        """The go-or-wait labels [B] of the batch (1 start, 0 hold, -1 none), from kdp-train."""
+        if DECISION_KEY not in batch:
+            raise ValueError(
+                f"decision_loss_weight={self.config.decision_loss_weight} needs the go-or-wait labels of the batch "
+                f"key {DECISION_KEY!r}, which kdp-train adds; lerobot-train's batches lack it (set "
+                "decision_loss_weight=0 there)"
+            )
+        return batch[DECISION_KEY].reshape(-1).to(obs_tokens.dtype)
+
+    def decision_loss(self, label: Tensor, obs_tokens: Tensor) -> Tensor:
+        """Binary cross-entropy of the go-or-wait head: over the samples with a label (0 without any),
+        or with ``decision_conditioning`` over every sample, "start" against everything else."""
+        logit = self.denoiser.decision_logit(obs_tokens)
+        target = (label == 1).to(logit.dtype)
+        bce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+        if self.config.decision_conditioning:
+            return bce.mean()
+        known = (label >= 0).to(logit.dtype)
+        return (bce * known).sum() / known.sum().clamp_min(1)
 
     # ---------------------------------------------------------------------------------------------
     # Inference.

@@ -201,7 +201,7 @@ class WindowSampler:
             state[..., cols] = (picked + jitter).clamp(low, high)
         out["action"] = self.columns["action"][act_idx]
         out["action_is_pad"] = act_pad
-        for k in ("task_index", "episode_index", "index"):
+        for k in ("task_index", "episode_index", "index", spec.DECISION_KEY):
             if k in self.columns:
                 out[k] = self.columns[k][idx]
         return out
@@ -309,6 +309,23 @@ def held_brake_history(state: torch.Tensor, episode_index: torch.Tensor, max_spe
         out[later[hold], col] = -1.0
         n += int(hold.sum())
     return out, n
+
+
+#: The go-or-wait labels of ``KDPConfig.decision_loss_weight``: at an ego standing below
+#: DECISION_STANDING_SPEED m/s, an accelerator label a2 >= DECISION_START starts it and a2 <= DECISION_HOLD
+#: holds it (labels between are a creep, neither).
+DECISION_STANDING_SPEED, DECISION_START, DECISION_HOLD = 0.5, 0.15, 0.0
+
+
+def decision_labels(action: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    """Per frame: 1 where the recorded label starts a standing ego, 0 where it holds it, -1 elsewhere
+    (a moving ego, or a creep)."""
+    a2 = action[:, spec.ACTION_NAMES.index("accel")]
+    standing = spec.ego_speed(state) < DECISION_STANDING_SPEED
+    out = torch.full(a2.shape, -1.0)
+    out[standing & (a2 <= DECISION_HOLD)] = 0.0
+    out[standing & (a2 >= DECISION_START)] = 1.0
+    return out
 
 
 def history_columns() -> list[int]:
@@ -601,6 +618,7 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
         weights = keyframes if weights is None else weights * keyframes
     if weights is not None:
         sampler.weight_frames(weights)
+    recorded_action = columns["action"]
     if hold_brake != 0.0:  # after the weights: they are drawn by the recorded labels
         columns["action"], record["hold_frames"] = hold_brake_labels(columns["action"], columns["observation.state"],
                                                                      hold_brake)
@@ -609,6 +627,10 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
                 columns["observation.state"], columns["episode_index"], hold_brake)
     if history_noise > 0:
         sampler.add_history_noise(history_noise, history_columns())
+    if getattr(cfg, "decision_loss_weight", 0.0) > 0:  # from the recorded labels, before --hold-brake's
+        columns[spec.DECISION_KEY] = decision_labels(recorded_action, columns["observation.state"])
+        record["decision_frames"] = {"start": int((columns[spec.DECISION_KEY] == 1).sum()),
+                                     "hold": int((columns[spec.DECISION_KEY] == 0).sum())}
     opt_cfg = cfg.get_optimizer_preset()
     optimizer = opt_cfg.build(policy.get_optim_params())
     sched_cfg = cfg.get_scheduler_preset()
@@ -635,7 +657,10 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
                initial=start, total=steps)
     try:
         for step in bar:
-            batch = pre(sampler.batch(batch_size, gen))
+            drawn = sampler.batch(batch_size, gen)
+            batch = pre(drawn)
+            if spec.DECISION_KEY in drawn:  # not a LeRobot key: the processors drop it
+                batch[spec.DECISION_KEY] = drawn[spec.DECISION_KEY]
             loss, info = policy.forward(batch)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"loss is {loss.item()} at step {step}")
