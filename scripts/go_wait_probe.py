@@ -18,7 +18,9 @@ The scorers, each giving a start frame a higher score than a hold frame when it 
 - ``logistic: observation`` and ``logistic: state only``: logistic regression on the normalized
   two-step observation, and on its ego state and navigation features alone (no LiDAR);
 - ``encoder from scratch``: the policy's observation encoder, freshly initialized and trained for
-  this decision alone (``--steps`` minibatches), with a linear head on its scene encoding.
+  this decision alone (``--steps`` minibatches), with a linear head on its scene encoding;
+- ``the policy's go-or-wait head`` (a policy trained with ``decision_loss_weight``): its probability
+  of a start.
 
 The table gives each scorer's AUC (the chance that a random start frame scores above a random hold
 frame; 0.5 is no information) with a 95 % interval from resampling test episodes, over all test
@@ -177,6 +179,17 @@ class PolicyView:
             return np.concatenate([self.model.build_obs(self.actor.pre(self.batch(frames, c))).numpy()
                                    for c in np.array_split(idx, -(-len(idx) // 2048))])
 
+    def head(self, obs: np.ndarray) -> np.ndarray | None:
+        """The policy's own go-or-wait head (``decision_loss_weight``), as a probability; None without one."""
+        import torch
+
+        den = self.model.denoiser
+        if den.decision_head is None:
+            return None
+        with torch.inference_mode():
+            return torch.cat([torch.sigmoid(den.decision_logit(den.encode_obs(c)))
+                              for c in torch.from_numpy(obs).split(2048)]).numpy()
+
     def encoding(self, obs: np.ndarray) -> np.ndarray:
         import torch
 
@@ -257,6 +270,9 @@ def main() -> None:
                                              obs_te[..., :n_state].reshape(len(obs_te), -1)),
         "encoder from scratch": fit_encoder(view.actor.config, obs_tr, tr_y, obs_te, args.steps),
     }
+    head = view.head(obs_te)
+    if head is not None:
+        scores["the policy's go-or-wait head"] = head
     episodes = test["episode"][te_idx]
     print(f"{args.scenario}: standing frames (below {DECISION_STANDING_SPEED:g} m/s), label start a2 >= "
           f"{DECISION_START:g}, hold a2 <= {DECISION_HOLD:g}\ntrain {args.train_root}: {len(tr_idx)} frames ({int(tr_y.sum())} starts) of "
