@@ -60,6 +60,9 @@ Options beyond ``lerobot-train``'s data path:
 - ``--history-noise STD`` (0 = off): N(0, STD^2) noise on the past actions in ``observation.state``
   of every drawn sample (clipped to [-1, 1]), so the policy cannot predict its next action by
   copying the last ones (the copycat problem of imitation with an action history).
+- A KDP config with ``decision_loss_weight`` > 0 gets the go-or-wait labels of a standing ego
+  (``decision_labels``, from the recorded labels) in the batch key ``spec.DECISION_KEY``, added
+  after the processors (which keep only LeRobot's keys); lerobot-train has no such labels.
 - ``--init-from PATH``: start from a ``pretrained_model``'s weights (same policy type and
   architecture) instead of a random init, e.g. to fine-tune the previous DAgger round's policy;
   normalization statistics still come from the new dataset.
