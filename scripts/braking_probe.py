@@ -145,6 +145,29 @@ def read_frames(root: str, lidar: bool = False) -> dict[str, np.ndarray]:
     return frames
 
 
+def previous_in_episode(ok: np.ndarray, episode: np.ndarray) -> np.ndarray:
+    """``ok`` where the frame before is of the same episode (the two-frame history a policy reads)."""
+    ok = ok.copy()
+    ok[0] = False
+    ok[1:] &= episode[1:] == episode[:-1]
+    return ok
+
+
+def history_batch(frames: dict[str, np.ndarray], idx: np.ndarray) -> dict:
+    """The recorded two-frame histories (the frame before and the frame) of the frames ``idx``."""
+    import torch
+
+    return {"observation.state": torch.from_numpy(np.stack([frames["state"][idx - 1], frames["state"][idx]], 1)),
+            "observation.environment_state": torch.from_numpy(np.stack([frames["lidar"][idx - 1], frames["lidar"][idx]], 1))}
+
+
+def require_two_frame_history(config, script: str) -> None:
+    """Refuse a policy whose observation history is not two consecutive frames."""
+    if config.n_obs_steps != 2 or config.obs_stride != 1:
+        raise SystemExit(f"{script}: histories are two consecutive frames (n_obs_steps 2, obs_stride 1); "
+                         f"this policy has {config.n_obs_steps}, {config.obs_stride}")
+
+
 def label_stats(root: str, frames: dict[str, np.ndarray], standing_speed: float = 0.5) -> None:
     a2, k = frames["a2"], frames["scenario"]
     speed = spec.ego_speed(frames["state"])
@@ -177,15 +200,11 @@ def standing_test(args, frames: dict[str, np.ndarray]) -> None:
     from kdp_lerobot.evaluation.benchmark import load_policy_actor
 
     torch.set_num_threads(args.threads)
-    state, lidar, a2, episode = frames["state"], frames["lidar"], frames["a2"], frames["episode"]
-    ok = (frames["scenario"] == spec.SCENARIOS.index(args.scenario)) & (spec.ego_speed(state) < args.standing_speed)
-    ok[0] = False
-    ok[1:] &= episode[1:] == episode[:-1]  # the frame before is of the same episode
+    state, a2 = frames["state"], frames["a2"]
+    ok = previous_in_episode((frames["scenario"] == spec.SCENARIOS.index(args.scenario))
+                             & (spec.ego_speed(state) < args.standing_speed), frames["episode"])
     actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps)
-    if actor.config.n_obs_steps != 2 or actor.config.obs_stride != 1:
-        raise SystemExit("braking_probe: the standing test builds histories of two consecutive frames "
-                         f"(n_obs_steps 2, obs_stride 1); this policy has {actor.config.n_obs_steps}, "
-                         f"{actor.config.obs_stride}")
+    require_two_frame_history(actor.config, "braking_probe")
     rng = np.random.default_rng(0)
     print(f"\n{args.policy} at standing {args.scenario} frames of {args.dataset_root} (below "
           f"{args.standing_speed:g} m/s; one sample each)\n")
@@ -199,8 +218,7 @@ def standing_test(args, frames: dict[str, np.ndarray]) -> None:
         pick = np.sort(rng.choice(idx, size=min(args.frames, len(idx)), replace=False))
         got = []
         for chunk in np.array_split(pick, -(-len(pick) // 100)):
-            batch = {"observation.state": torch.from_numpy(np.stack([state[chunk - 1], state[chunk]], 1)),
-                     "observation.environment_state": torch.from_numpy(np.stack([lidar[chunk - 1], lidar[chunk]], 1))}
+            batch = history_batch(frames, chunk)
             actor.policy.reset()
             generators = [torch.Generator().manual_seed(int(i)) for i in chunk]
             with torch.inference_mode():

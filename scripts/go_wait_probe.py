@@ -35,6 +35,8 @@ import argparse
 
 import numpy as np
 
+from braking_probe import history_batch, previous_in_episode, read_frames, require_two_frame_history
+
 from kdp_lerobot import spec
 
 ONSET_ACCEL = 0.05  # the last executed accelerator at or below this: the ego was not yet starting
@@ -49,11 +51,8 @@ def standing_frames(frames: dict[str, np.ndarray], scenario: str) -> tuple[np.nd
     from kdp_lerobot.training.inmemory import decision_labels
 
     label = decision_labels(torch.from_numpy(frames["a2"][:, None]).expand(-1, 2), torch.from_numpy(frames["state"])).numpy()
-    episode = frames["episode"]
-    ok = (frames["scenario"] == spec.SCENARIOS.index(scenario)) & (label >= 0)
-    ok[0] = False
-    ok[1:] &= episode[1:] == episode[:-1]
-    idx = np.flatnonzero(ok)
+    idx = np.flatnonzero(previous_in_episode((frames["scenario"] == spec.SCENARIOS.index(scenario)) & (label >= 0),
+                                             frames["episode"]))
     return idx, label[idx].astype(np.float32)
 
 
@@ -158,25 +157,15 @@ class PolicyView:
         from kdp_lerobot.evaluation.benchmark import load_policy_actor
 
         self.actor = load_policy_actor(path, "cpu", "DDIM", num_inference_steps)
-        cfg = self.actor.config
-        if cfg.n_obs_steps != 2 or cfg.obs_stride != 1:
-            raise SystemExit("go_wait_probe: histories are two consecutive frames (n_obs_steps 2, obs_stride 1); "
-                             f"this policy has {cfg.n_obs_steps}, {cfg.obs_stride}")
+        require_two_frame_history(self.actor.config, "go_wait_probe")
         self.model = self.actor.policy.model
-
-    @staticmethod
-    def batch(frames: dict[str, np.ndarray], idx: np.ndarray) -> dict:
-        import torch
-
-        return {"observation.state": torch.from_numpy(np.stack([frames["state"][idx - 1], frames["state"][idx]], 1)),
-                "observation.environment_state": torch.from_numpy(np.stack([frames["lidar"][idx - 1], frames["lidar"][idx]], 1))}
 
     def observations(self, frames, idx: np.ndarray) -> np.ndarray:
         """Normalized histories [N, 2, dim], as the denoiser reads them."""
         import torch
 
         with torch.inference_mode():
-            return np.concatenate([self.model.build_obs(self.actor.pre(self.batch(frames, c))).numpy()
+            return np.concatenate([self.model.build_obs(self.actor.pre(history_batch(frames, c))).numpy()
                                    for c in np.array_split(idx, -(-len(idx) // 2048))])
 
     def head(self, obs: np.ndarray) -> np.ndarray | None:
@@ -204,7 +193,7 @@ class PolicyView:
         starts = np.zeros(len(idx))
         for chunk_pos in np.array_split(np.arange(len(idx)), -(-len(idx) // 100)):
             chunk = idx[chunk_pos]
-            batch = self.actor.pre(self.batch(frames, chunk))
+            batch = self.actor.pre(history_batch(frames, chunk))
             for k in range(samples):
                 self.actor.policy.reset()
                 generators = [torch.Generator().manual_seed(int(i) * 100 + k) for i in chunk]
@@ -216,7 +205,6 @@ class PolicyView:
 
 def read_roots(roots: list[str]) -> dict[str, np.ndarray]:
     """Frames of several datasets, episodes numbered apart."""
-    from braking_probe import read_frames
 
     parts = [read_frames(r, lidar=True) for r in roots]
     offset = 0
