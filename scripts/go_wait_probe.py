@@ -20,7 +20,8 @@ The scorers, each giving a start frame a higher score than a hold frame when it 
 - ``encoder from scratch``: the policy's observation encoder, freshly initialized and trained for
   this decision alone (``--steps`` minibatches), with a linear head on its scene encoding;
 - ``the policy's go-or-wait head`` (a policy trained with ``decision_loss_weight``): its probability
-  of a start.
+  of a start;
+- ``the policy's start gate`` (a checkpoint written by ``kdp-gate``): its probability of a start.
 
 The table gives each scorer's AUC (the chance that a random start frame scores above a random hold
 frame; 0.5 is no information) with a 95 % interval from resampling test episodes, over all test
@@ -179,6 +180,16 @@ class PolicyView:
             return torch.cat([torch.sigmoid(den.decision_logit(den.encode_obs(c)))
                               for c in torch.from_numpy(obs).split(2048)]).numpy()
 
+    def gate(self, obs: np.ndarray) -> np.ndarray | None:
+        """The policy's start gate (``kdp-gate``), as a probability of a start; None without one."""
+        import torch
+
+        gate = self.model.gate
+        if gate is None:
+            return None
+        with torch.inference_mode():
+            return torch.cat([torch.sigmoid(gate.logit(c)) for c in torch.from_numpy(obs).split(2048)]).numpy()
+
     def encoding(self, obs: np.ndarray) -> np.ndarray:
         import torch
 
@@ -261,6 +272,9 @@ def main() -> None:
     head = view.head(obs_te)
     if head is not None:
         scores["the policy's go-or-wait head"] = head
+    gate = view.gate(obs_te)
+    if gate is not None:
+        scores["the policy's start gate"] = gate
     episodes = test["episode"][te_idx]
     print(f"{args.scenario}: standing frames (below {DECISION_STANDING_SPEED:g} m/s), label start a2 >= "
           f"{DECISION_START:g}, hold a2 <= {DECISION_HOLD:g}\ntrain {args.train_root}: {len(tr_idx)} frames ({int(tr_y.sum())} starts) of "

@@ -398,21 +398,74 @@ def cost(cmd: DocCommand) -> float:
     return COST_S.get(program, DEFAULT_COST_S)
 
 
+#: How much :func:`shards` weighs the summed load of all shards against the largest one: the other
+#: tests fill the workers around the shards, so a prerequisite run twice costs as much as an
+#: unbalanced split (and a weight above 1 lets the search leave a balanced split that repeats more).
+DUPLICATE_WEIGHT = 3.0
+
+
 def shards(cmds: list[DocCommand], n: int) -> list[list[int]]:
     """Split the commands (in run order) into ``n`` lists of indices that can run in separate
     workspaces: each list holds everything its commands need, in run order, so a prerequisite can be
-    in several lists. Greedy balancing: the costliest remaining command (with what it needs) goes to
-    the list where it adds the least time."""
+    in several lists. Each command is owned by one list, which then holds it and what it needs.
+    Greedy start: the costliest remaining command (with what it needs) goes to the list where it
+    adds the least time. Then a local search moves, for one command at a time, every command that
+    needs it (and it) to another list while that lowers ``largest load + DUPLICATE_WEIGHT * summed
+    load``: the greedy start splits chains that many commands read (a DAgger round's recordings)
+    between the lists, and runs them twice. Deterministic: every xdist worker computes the same."""
     needs = prerequisites(cmds)
     costs = [cost(c) for c in cmds]
     closure = [needs[j] | {j} for j in range(len(cmds))]
-    members: list[set[int]] = [set() for _ in range(max(1, n))]
-    load = [0.0] * len(members)
+    k_lists = max(1, n)
+    owner = [-1] * len(cmds)
+    members: list[set[int]] = [set() for _ in range(k_lists)]
+    load = [0.0] * k_lists
     for j in sorted(range(len(cmds)), key=lambda j: -sum(costs[i] for i in closure[j])):
         if any(j in m for m in members):
             continue
         added = [sum(costs[i] for i in closure[j] - m) for m in members]
-        k = min(range(len(members)), key=lambda k: (load[k] + added[k], k))
+        k = min(range(k_lists), key=lambda k: (load[k] + added[k], k))
         members[k] |= closure[j]
         load[k] += added[k]
-    return [sorted(m) for m in members if m]
+        owner[j] = k
+    for j in range(len(cmds)):  # a prerequisite another command brought in: owned where it first ran
+        if owner[j] < 0:
+            owner[j] = next(k for k, m in enumerate(members) if j in m)
+    # count[k][i]: the commands owned by list k that need i (or are i); list k holds i while it is > 0
+    count = [[0] * len(cmds) for _ in range(k_lists)]
+    load = [0.0] * k_lists
+    for j, k in enumerate(owner):
+        for i in closure[j]:
+            load[k] += costs[i] if count[k][i] == 0 else 0.0
+            count[k][i] += 1
+
+    def move(j: int, to: int) -> None:
+        k = owner[j]
+        for i in closure[j]:
+            count[k][i] -= 1
+            load[k] -= costs[i] if count[k][i] == 0 else 0.0
+            load[to] += costs[i] if count[to][i] == 0 else 0.0
+            count[to][i] += 1
+        owner[j] = to
+
+    def objective() -> float:
+        return max(load) + DUPLICATE_WEIGHT * sum(load)
+
+    dependents = [[j for j in range(len(cmds)) if i in closure[j]] for i in range(len(cmds))]
+    improved = k_lists > 1
+    while improved:
+        improved = False
+        for group in dependents:
+            for to in range(k_lists):
+                before, old = objective(), [owner[j] for j in group]
+                if all(k == to for k in old):
+                    continue
+                for j in group:
+                    move(j, to)
+                if objective() < before - 1e-9:
+                    improved = True
+                else:
+                    for j, k in zip(group, old):
+                        move(j, k)
+    held = [sorted(i for i in range(len(cmds)) if count[k][i] > 0) for k in range(k_lists)]
+    return [h for h in held if h]

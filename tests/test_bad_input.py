@@ -76,6 +76,8 @@ THREADS_CLIS = {
     "kdp-record": ("kdp_lerobot.dataset.record", ["--root", "nowhere", "--policy", "nowhere"]),
     "kdp-train": ("kdp_lerobot.training.inmemory", ["--dataset-root", "nowhere", "--output-dir", "nowhere"]),
     "kdp-select": ("kdp_lerobot.evaluation.select", ["--run", "nowhere"]),
+    "kdp-gate": ("kdp_lerobot.training.gate", ["--policy", "nowhere", "--dataset-root", "nowhere",
+                                               "--output-dir", "nowhere"]),
 }
 
 

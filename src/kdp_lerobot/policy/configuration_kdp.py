@@ -298,6 +298,20 @@ class KDPConfig(PreTrainedConfig):
     #: which the sampler otherwise draws anew at each decision from a distribution that holds both,
     #: becomes the classifier's choice; the plan itself stays the diffusion model's.
     decision_conditioning: bool = False
+    #: A start gate (:mod:`.gate`): a go-or-wait classifier with its own observation encoder, trained
+    #: by ``kdp-gate`` on standing frames after the policy, which caps the accelerator of a standing
+    #: ego at "no throttle" until the classifier has said "start" for ``start_gate_frames`` decisions
+    #: in a row. The policy's samples barely tell a start from a hold at a yield line; a dedicated
+    #: classifier on the same observation does (docs/results.md, "A start gate"). Default off: no
+    #: gate, and checkpoints without one load unchanged.
+    start_gate: bool = False
+    #: The gate's p(start) at or above which a decision counts as "start".
+    start_gate_threshold: float = 0.5
+    #: Consecutive "start" decisions of a standing ego before it may start (1: every one alone).
+    start_gate_frames: int = 3
+    #: With the gate: the accelerator (raw, in [0, 1]) executed at least once a start is permitted;
+    #: None: the policy's own (the gate only vetoes).
+    start_gate_start: float | None = None
 
     # ----------------------------------------------------------------------------------------------
     # Training presets (used by lerobot-train unless --use_policy_training_preset=false). The batch
@@ -462,6 +476,12 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(f"decision_loss_weight must be a finite weight >= 0 (0 = off). Got {self.decision_loss_weight}.")
         if self.decision_conditioning and self.decision_loss_weight == 0:
             raise ValueError("decision_conditioning needs decision_loss_weight > 0 (the head whose decision it reads)")
+        if not 0.0 < self.start_gate_threshold < 1.0:
+            raise ValueError(f"start_gate_threshold must be a probability in (0, 1). Got {self.start_gate_threshold}.")
+        if self.start_gate_frames < 1:
+            raise ValueError(f"start_gate_frames must be >= 1. Got {self.start_gate_frames}.")
+        if self.start_gate_start is not None and not 0.0 < self.start_gate_start <= 1.0:
+            raise ValueError(f"start_gate_start must be an accelerator in (0, 1] or None. Got {self.start_gate_start}.")
         if self.clip_sample and self.clip_sample_range <= 0:
             raise ValueError(f"clip_sample_range must be > 0. Got {self.clip_sample_range}.")
         if self.drop_n_last_frames < 0:

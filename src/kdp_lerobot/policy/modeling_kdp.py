@@ -30,6 +30,7 @@ from .capture import RoutingRecorder
 from .configuration_kdp import KDPConfig, saved_config_dict, upgrade_saved_config
 from .backends import Inference
 from .denoiser import KDPDenoiser
+from .gate import make_start_gate
 from .moe import (
     RouterOutput,
     SparseMoE,
@@ -65,6 +66,8 @@ class KDPModel(nn.Module):
         self.obs_keys = list(config.observation_features)
         self.action_dim = config.action_feature.shape[0]
         self.denoiser = KDPDenoiser(config, config.observation_dim, self.action_dim)
+        # start_gate: the go-or-wait classifier of a standing ego (trained afterwards by kdp-gate)
+        self.gate = make_start_gate(config) if config.start_gate else None
         self.noise_scheduler = make_noise_scheduler(config)
         self.num_inference_steps = config.num_inference_steps or config.num_train_timesteps
         # Not a submodule: the inference backends over the denoiser's own parameters.
@@ -273,6 +276,7 @@ class KDPPolicy(PreTrainedPolicy):
         self._queues: dict[str, deque] = {}
         self._episode_noise = EpisodeNoise()
         self._ensembler = None
+        self._gate_run: Tensor | None = None  # start_gate: consecutive "start" decisions per env
         if config.temporal_ensemble_coeff is not None:
             from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 
@@ -316,6 +320,7 @@ class KDPPolicy(PreTrainedPolicy):
         self._queues = {key: deque(maxlen=self.config.observation_window) for key in self.model.obs_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
         self._episode_noise.clear()  # sampler_noise="episode": the next episode draws its own
+        self._gate_run = None
         if self._ensembler is not None:
             self._ensembler.reset()
 
@@ -333,9 +338,7 @@ class KDPPolicy(PreTrainedPolicy):
         queues when ``select_action`` filled them, else the batch itself ([B, n_obs, dim] or [B, dim]).
         ``generator``: the sampler's randomness, one for the batch or one per sample."""
         if any(len(self._queues[k]) > 0 for k in self.model.obs_keys):
-            # Every obs_stride-th frame, ending at the current one: the dataset's observation_delta_indices.
-            stride = self.config.obs_stride
-            obs_batch = {k: torch.stack(list(self._queues[k])[::stride], dim=1) for k in self.model.obs_keys}
+            obs_batch = self._history()
         else:
             obs_batch = {}
             for k in self.model.obs_keys:
@@ -344,6 +347,12 @@ class KDPPolicy(PreTrainedPolicy):
         obs_batch.update(self._task_keys(batch))
         return self.model.generate_actions(obs_batch, noise=noise, recorder=self._recorder, generator=generator,
                                            n_actions=n_actions)
+
+    def _history(self) -> dict[str, Tensor]:
+        """The queued observation history [B, n_obs, dim] per key: every obs_stride-th frame, ending
+        at the current one (the dataset's observation_delta_indices)."""
+        stride = self.config.obs_stride
+        return {k: torch.stack(list(self._queues[k])[::stride], dim=1) for k in self.model.obs_keys}
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None,
@@ -356,16 +365,29 @@ class KDPPolicy(PreTrainedPolicy):
         ``generator`` (or torch's global generator) gave the first one. With
         ``temporal_ensemble_coeff`` every call samples a whole plan and returns the ensembled action
         (with ``temporal_ensemble_brake_dim``, that dimension the lower of the ensemble's and the newest
-        plan's).
+        plan's). With ``start_gate``, the start gate then caps the accelerator of a standing ego
+        (:mod:`.gate`).
         """
         task = self._task_keys(batch)
         batch = {k: batch[k] for k in self.model.obs_keys}
         self._queues = populate_queues(self._queues, batch)
+        action = self._policy_action({**batch, **task}, noise, generator)
+        gate = self.model.gate
+        if gate is None:
+            return action
+        history = self._history()
+        state_now = history[OBS_STATE][:, -1]
+        action, self._gate_run = gate.apply(self.model.build_obs(history), state_now, action, self._gate_run)
+        return action
+
+    def _policy_action(self, batch: dict[str, Tensor], noise: Tensor | None, generator: Generators) -> Tensor:
+        """The diffusion policy's own action once the observation queues hold the current frame
+        (:meth:`select_action` before the start gate)."""
         if len(self._queues[ACTION]) == 0:
             if self.config.sampler_noise == "episode":
                 generator = self._episode_noise.generators(generator, next(iter(batch.values())).device)
             if self._ensembler is not None:
-                plan = self.predict_action_chunk({**batch, **task}, noise=noise, generator=generator,
+                plan = self.predict_action_chunk(batch, noise=noise, generator=generator,
                                                  n_actions=self.model.plan_length)
                 action = self._ensembler.update(plan)
                 brake_dim = self.config.temporal_ensemble_brake_dim
@@ -373,7 +395,7 @@ class KDPPolicy(PreTrainedPolicy):
                     action = action.clone()  # a view of the ensembler's buffer
                     action[:, brake_dim] = torch.minimum(action[:, brake_dim], plan[:, 0, brake_dim])
                 return action
-            actions = self.predict_action_chunk({**batch, **task}, noise=noise, generator=generator)
+            actions = self.predict_action_chunk(batch, noise=noise, generator=generator)
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()
 

@@ -1,0 +1,109 @@
+"""The start gate: may a standing ego start? A go-or-wait classifier beside the diffusion policy.
+
+At a yield line the policy must choose between holding and starting; its samples barely tell the
+two apart (docs/results.md, "Go or wait: what the observation holds": AUC 0.63 on unseen
+Roundabout frames), while the same observation encoder trained for that decision alone separates
+them at about 0.86. The gate is that classifier, kept inside the policy:
+
+* its own observation encoder (the denoiser's memory encoder, separate weights: trained beside the
+  denoising loss, a shared encoder did not learn the decision) and a linear head on its scene
+  encoding, giving p(start) for the observation history the policy reads;
+* where the ego stands (its normalized speed below ``standing_speed``), the executed accelerator is
+  capped at ``hold_accel`` (no throttle) until p(start) >= ``start_gate_threshold`` held for
+  ``start_gate_frames`` decisions in a row: one confident frame in a long wait is not enough, as
+  with temporal ensembling. Once permitted, the policy's own action is executed (or, with
+  ``start_gate_start``, at least that accelerator).
+
+``kdp-gate`` (:mod:`kdp_lerobot.training.gate`) trains it on an existing checkpoint's data and sets
+the two thresholds from the checkpoint's normalization; a gate that was never trained refuses to
+drive.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+from torch import Tensor, nn
+
+from .configuration_kdp import KDPConfig
+from .denoiser import KDPDenoiser
+
+
+def encoder_config(config: KDPConfig) -> KDPConfig:
+    """The policy's config for an observation encoder alone: the denoiser's memory encoders, no
+    decoder layers, experts or heads (a copy; not re-validated, since no layers is no valid policy)."""
+    enc = copy.copy(config)
+    enc.n_layer, enc.use_moe = 0, False
+    enc.decision_loss_weight, enc.decision_conditioning, enc.start_gate = 0.0, False, False
+    return enc
+
+
+def make_start_gate(config: KDPConfig) -> StartGate:
+    """The start gate of a driving-env policy config (its state and action layouts are the env's)."""
+    from kdp_lerobot import spec
+
+    state = config.robot_state_feature
+    if state is None or state.shape[0] != spec.STATE_DIM:
+        raise ValueError(f"start_gate reads the ego's speed from the driving env's observation.state "
+                         f"({spec.STATE_DIM} values); this policy's is {None if state is None else state.shape[0]}")
+    return StartGate(config, config.observation_dim, config.action_feature.shape[0], spec.STATE_NAMES.index("speed"),
+                     spec.ACTION_NAMES.index("accel"))
+
+
+class StartGate(nn.Module):
+    """p(start) of a standing ego from its normalized observation history, and the gating rule."""
+
+    def __init__(self, config: KDPConfig, obs_dim: int, action_dim: int, speed_index: int, accel_index: int):
+        super().__init__()
+        self.config = config
+        self.speed_index, self.accel_index = speed_index, accel_index
+        self.encoder = KDPDenoiser(encoder_config(config), obs_dim, action_dim)
+        self.head = nn.Linear(config.n_emb, 1)
+        # Normalized units, set by kdp-gate from the checkpoint's statistics (NaN: never trained).
+        self.register_buffer("standing_speed", torch.tensor(float("nan")))
+        self.register_buffer("hold_accel", torch.tensor(float("nan")))
+        self.register_buffer("start_accel", torch.tensor(float("nan")))
+
+    def logit(self, obs: Tensor) -> Tensor:
+        """obs [B, n_obs, obs_dim] (normalized, as the denoiser reads it) -> the logit of a start [B]."""
+        return self.head(self.encoder.scene_encoding(self.encoder.encode_obs(obs)))[:, 0]
+
+    @property
+    def trained(self) -> bool:
+        return bool(torch.isfinite(self.standing_speed)) and bool(torch.isfinite(self.hold_accel))
+
+    def set_thresholds(self, standing_speed: float, hold_accel: float, start_accel: float | None) -> None:
+        """The standing speed and the capped / forced accelerator, in the policy's normalized units."""
+        self.standing_speed.fill_(standing_speed)
+        self.hold_accel.fill_(hold_accel)
+        self.start_accel.fill_(float("nan") if start_accel is None else start_accel)
+
+    def standing(self, state: Tensor) -> Tensor:
+        """[B] whether the ego of each normalized ``observation.state`` row [B, state_dim] stands."""
+        return state[:, self.speed_index] < self.standing_speed
+
+    def apply(self, obs: Tensor, state: Tensor, action: Tensor, run: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Gate the normalized actions [B, A] of one decision. ``run`` [B]: each env's count of
+        consecutive standing decisions with p(start) >= threshold so far (None: a new episode).
+        Returns the executed actions and the new counts."""
+        if not self.trained:
+            raise ValueError("this policy's start gate was never trained (start_gate=True without kdp-gate): "
+                             "train it with `kdp-gate --policy ... --dataset-root ... --output-dir ...`")
+        cfg = self.config
+        standing = self.standing(state)
+        with torch.inference_mode():
+            p_start = torch.sigmoid(self.logit(obs)) if bool(standing.any()) else torch.zeros(len(state))
+        go = standing & (p_start >= cfg.start_gate_threshold)
+        run = torch.zeros(len(state), dtype=torch.long) if run is None else run
+        run = torch.where(go, run + 1, torch.zeros_like(run))
+        action = action.clone()
+        a = action[:, self.accel_index]
+        hold = standing & (run < cfg.start_gate_frames)
+        action[:, self.accel_index] = torch.where(hold, torch.minimum(a, self.hold_accel.to(a.dtype)), a)
+        if not math.isnan(float(self.start_accel)):
+            start = standing & ~hold
+            a = action[:, self.accel_index]
+            action[:, self.accel_index] = torch.where(start, torch.maximum(a, self.start_accel.to(a.dtype)), a)
+        return action, run
