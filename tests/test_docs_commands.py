@@ -127,6 +127,9 @@ def _check_outputs(text: str, ws: Path, started: float) -> None:
         last = out_dir / "checkpoints" / "last" / "pretrained_model"
         assert (last / "config.json").is_file() and (last / "model.safetensors").is_file()
         assert (out_dir / "checkpoints" / f"{steps:06d}").is_dir(), "no checkpoint at the last step"
+    elif program == "kdp-gate":
+        ckpt = ws / _flag(text, "--output-dir") / "pretrained_model"
+        assert json.loads((ckpt / "config.json").read_text())["start_gate"] is True and (ckpt / "kdp_gate.json").is_file()
     elif program == "lerobot-eval":
         given = _flag(text, "--output_dir")
         found = [ws / given / "eval_info.json"] if given else [
