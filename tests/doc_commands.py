@@ -36,6 +36,10 @@ STEP_DIVISOR = 5000
 #: Episode time limit in the shrunk commands (``KDP_MAX_EPISODE_STEPS``), except for recording:
 #: the recorder keeps only episodes the expert finished, which needs the scenarios' own limits.
 SHRUNK_EPISODE_STEPS = 25
+#: The time limit of a shrunk DAgger recording (``kdp-record --policy``), which keeps every
+#: episode: a barely trained policy often drives until the scenario's own limit (500-600
+#: decisions, most of the docs test's time), while this still reaches the junctions' yield lines.
+SHRUNK_DAGGER_EPISODE_STEPS = 150
 #: Placeholders a user fills in.
 PLACEHOLDERS = {"<user>": "local", "<hf_user>": "local"}
 
@@ -128,6 +132,8 @@ def rules_markdown() -> str:
     rows.append(f"| every command but `kdp-record` | `KDP_MAX_EPISODE_STEPS={SHRUNK_EPISODE_STEPS}` in its environment "
                 "(caps every scenario's time limit; the recorder keeps only finished episodes, so it runs "
                 "with the real limits) |")
+    rows.append(f"| a DAgger recording (`kdp-record` with `--policy`) | `KDP_MAX_EPISODE_STEPS={SHRUNK_DAGGER_EPISODE_STEPS}` (a DAgger "
+                "recording keeps every episode, and a barely trained policy would drive to the real limit) |")
     rows.append("| " + ", ".join(f"`{k}`" for k in PLACEHOLDERS) + f" | `{next(iter(PLACEHOLDERS.values()))}` |")
     return "\n".join(rows)
 
@@ -273,6 +279,13 @@ def ordered_commands() -> list[DocCommand]:
 WRITE_FLAGS = ("--root", "--output-dir", "--output_dir", "--out")
 #: Where commands write and read (relative to the repository root).
 _PATH = re.compile(r"(?<![\w/.-])((?:outputs|docs|datasets)/[^\s'\";|&)]*)")
+
+
+def episode_limit(cmd: DocCommand) -> int | None:
+    """The ``KDP_MAX_EPISODE_STEPS`` a command runs with (None: the scenarios' own limits)."""
+    if phase(cmd) != 1:
+        return SHRUNK_EPISODE_STEPS
+    return SHRUNK_DAGGER_EPISODE_STEPS if re.search(r"\s--policy[ =]", cmd.text) else None
 
 
 def runnable_text(cmd: DocCommand) -> str:

@@ -93,8 +93,9 @@ def workspace(workspaces, shard: int, fork_server, tmp_path_factory) -> Path:
 
 def _env(cmd: dc.DocCommand) -> dict[str, str]:
     env = cli_environment()
-    if dc.phase(cmd) != 1:
-        env[MAX_STEPS_VAR] = str(dc.SHRUNK_EPISODE_STEPS)
+    limit = dc.episode_limit(cmd)
+    if limit is not None:
+        env[MAX_STEPS_VAR] = str(limit)
     else:
         env.pop(MAX_STEPS_VAR, None)
     return env
@@ -328,6 +329,9 @@ def test_command_paths_and_prerequisites():
     styles = dc.DocCommand("x.md:9", "shell", "for style in a b; do .venv/bin/kdp-record --root outputs/d_${style} "
                            "--repo-id local/d_${style} --expert-style ${style}; done")
     assert dc.phase(styles) == dc.phase(record) == 1 and dc.phase(train) == 2  # recordings run with the real limits
+    dagger = dc.DocCommand("x.md:10", "shell", ".venv/bin/kdp-record --root outputs/r1 --policy outputs/t/p --beta 0.3")
+    assert [dc.episode_limit(c) for c in (record, styles, dagger, train)] == [
+        None, None, dc.SHRUNK_DAGGER_EPISODE_STEPS, dc.SHRUNK_EPISODE_STEPS]
     assert dc.writes(styles) == {"outputs/d_a"}  # the shrunk loop records its first style only
 
 
