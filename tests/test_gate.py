@@ -39,6 +39,7 @@ def normalized_obs(speeds: list[float]) -> dict:
     ({"start_gate_threshold": 1.0}, "start_gate_threshold must be a probability"),
     ({"start_gate_frames": 0}, "start_gate_frames must be >= 1"),
     ({"start_gate_start": 0.0}, "start_gate_start must be an accelerator"),
+    ({"start_gate_veto": False}, "start_gate_veto=False needs start_gate_start"),
 ])
 def test_gate_config_validation(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -75,6 +76,16 @@ def test_gate_start_accel_forces_a_permitted_start(monkeypatch):
     monkeypatch.setattr(policy, "_policy_action", lambda batch, noise, generator: torch.tensor([[0.0, -0.5]]))
     policy.reset()
     assert float(policy.select_action(normalized_obs([-1.0]))[0, ACCEL]) == pytest.approx(0.3)
+
+
+def test_gate_without_veto_only_starts(monkeypatch):
+    policy = gated_policy(start_gate_frames=2, start_gate_start=0.3, start_gate_veto=False)
+    monkeypatch.setattr(policy.model.gate, "logit", lambda obs: torch.full((len(obs),), 5.0))
+    monkeypatch.setattr(policy, "_policy_action", lambda batch, noise, generator: torch.tensor([[0.0, 0.8], [0.0, -0.5]]))
+    policy.reset()
+    first, second = (policy.select_action(normalized_obs([-1.0, -1.0])) for _ in range(2))
+    assert first[:, ACCEL].tolist() == pytest.approx([0.8, -0.5]), "no cap before the gate permits a start"
+    assert second[:, ACCEL].tolist() == pytest.approx([0.8, 0.3]), "then at least the start accelerator"
 
 
 def test_untrained_gate_refuses_to_drive():

@@ -312,6 +312,9 @@ class KDPConfig(PreTrainedConfig):
     #: With the gate: the accelerator (raw, in [0, 1]) executed at least once a start is permitted;
     #: None: the policy's own (the gate only vetoes).
     start_gate_start: float | None = None
+    #: With the gate: cap the accelerator until a start is permitted. False (needs
+    #: ``start_gate_start``): never cap, only start a standing ego the gate has said "start" for.
+    start_gate_veto: bool = True
 
     # ----------------------------------------------------------------------------------------------
     # Training presets (used by lerobot-train unless --use_policy_training_preset=false). The batch
@@ -482,6 +485,8 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(f"start_gate_frames must be >= 1. Got {self.start_gate_frames}.")
         if self.start_gate_start is not None and not 0.0 < self.start_gate_start <= 1.0:
             raise ValueError(f"start_gate_start must be an accelerator in (0, 1] or None. Got {self.start_gate_start}.")
+        if not self.start_gate_veto and self.start_gate_start is None:
+            raise ValueError("start_gate_veto=False needs start_gate_start (a gate that neither caps nor starts does nothing)")
         if self.clip_sample and self.clip_sample_range <= 0:
             raise ValueError(f"clip_sample_range must be > 0. Got {self.clip_sample_range}.")
         if self.drop_n_last_frames < 0:

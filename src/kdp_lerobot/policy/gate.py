@@ -12,7 +12,8 @@ them at about 0.86. The gate is that classifier, kept inside the policy:
   capped at ``hold_accel`` (no throttle) until p(start) >= ``start_gate_threshold`` held for
   ``start_gate_frames`` decisions in a row: one confident frame in a long wait is not enough, as
   with temporal ensembling. Once permitted, the policy's own action is executed (or, with
-  ``start_gate_start``, at least that accelerator).
+  ``start_gate_start``, at least that accelerator); with ``start_gate_veto=False`` nothing is
+  capped, and the gate only starts a standing ego it has said "start" for.
 
 ``kdp-gate`` (:mod:`kdp_lerobot.training.gate`) trains it on an existing checkpoint's data and sets
 the two thresholds from the checkpoint's normalization; a gate that was never trained refuses to
@@ -101,7 +102,8 @@ class StartGate(nn.Module):
         action = action.clone()
         a = action[:, self.accel_index]
         hold = standing & (run < cfg.start_gate_frames)
-        action[:, self.accel_index] = torch.where(hold, torch.minimum(a, self.hold_accel.to(a.dtype)), a)
+        if cfg.start_gate_veto:
+            action[:, self.accel_index] = torch.where(hold, torch.minimum(a, self.hold_accel.to(a.dtype)), a)
         if not math.isnan(float(self.start_accel)):
             start = standing & ~hold
             a = action[:, self.accel_index]

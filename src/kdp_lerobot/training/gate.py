@@ -11,7 +11,7 @@ the written ``pretrained_model`` has ``start_gate=true`` and loads wherever the 
 (kdp-benchmark, lerobot-eval). The gate's standing speed (``decision_labels``' 0.5 m/s) and its
 capped accelerator (0, no throttle) are stored in the policy's normalized units, read from the
 checkpoint's own normalization. ``--policy-option key=value`` sets the gate's config fields
-(``start_gate_threshold``, ``start_gate_frames``, ``start_gate_start``).
+(``start_gate_threshold``, ``start_gate_frames``, ``start_gate_start``, ``start_gate_veto``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy as np
 from kdp_lerobot import spec
 
 #: The config fields of the gate that --policy-option may set.
-GATE_FIELDS = ("start_gate_threshold", "start_gate_frames", "start_gate_start")
+GATE_FIELDS = ("start_gate_threshold", "start_gate_frames", "start_gate_start", "start_gate_veto")
 
 
 def normalized_thresholds(actor, standing_speed: float, hold_accel: float, start_accel: float | None):
