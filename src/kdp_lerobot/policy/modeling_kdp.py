@@ -365,7 +365,7 @@ class KDPPolicy(PreTrainedPolicy):
         ``generator`` (or torch's global generator) gave the first one. With
         ``temporal_ensemble_coeff`` every call samples a whole plan and returns the ensembled action
         (with ``temporal_ensemble_brake_dim``, that dimension the lower of the ensemble's and the newest
-        plan's). With ``start_gate``, the start gate then caps the accelerator of a standing ego
+        plan's). With ``start_gate``, the start gate then sets the accelerator of a standing ego
         (:mod:`.gate`).
         """
         task = self._task_keys(batch)
