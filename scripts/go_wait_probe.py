@@ -169,6 +169,14 @@ class PolicyView:
             return np.concatenate([self.model.build_obs(self.actor.pre(history_batch(frames, c))).numpy()
                                    for c in np.array_split(idx, -(-len(idx) // 2048))])
 
+    @staticmethod
+    def _per_chunk(fn, obs: np.ndarray) -> np.ndarray:
+        """``fn`` of the normalized histories, 2048 at a time, without autograd."""
+        import torch
+
+        with torch.inference_mode():
+            return torch.cat([fn(c) for c in torch.from_numpy(obs).split(2048)]).numpy()
+
     def head(self, obs: np.ndarray) -> np.ndarray | None:
         """The policy's own go-or-wait head (``decision_loss_weight``), as a probability; None without one."""
         import torch
@@ -176,9 +184,7 @@ class PolicyView:
         den = self.model.denoiser
         if den.decision_head is None:
             return None
-        with torch.inference_mode():
-            return torch.cat([torch.sigmoid(den.decision_logit(den.encode_obs(c)))
-                              for c in torch.from_numpy(obs).split(2048)]).numpy()
+        return self._per_chunk(lambda c: torch.sigmoid(den.decision_logit(den.encode_obs(c))), obs)
 
     def gate(self, obs: np.ndarray) -> np.ndarray | None:
         """The policy's start gate (``kdp-gate``), as a probability of a start; None without one."""
@@ -187,15 +193,11 @@ class PolicyView:
         gate = self.model.gate
         if gate is None:
             return None
-        with torch.inference_mode():
-            return torch.cat([torch.sigmoid(gate.logit(c)) for c in torch.from_numpy(obs).split(2048)]).numpy()
+        return self._per_chunk(lambda c: torch.sigmoid(gate.logit(c)), obs)
 
     def encoding(self, obs: np.ndarray) -> np.ndarray:
-        import torch
-
         den = self.model.denoiser
-        with torch.inference_mode():
-            return torch.cat([den.scene_encoding(den.encode_obs(c)) for c in torch.from_numpy(obs).split(2048)]).numpy()
+        return self._per_chunk(lambda c: den.scene_encoding(den.encode_obs(c)), obs)
 
     def start_share(self, frames, idx: np.ndarray, samples: int) -> np.ndarray:
         """The share of ``samples`` plans per frame whose first a2 is above 0.05."""
