@@ -13,6 +13,7 @@ import torch
 from kdp_lerobot import spec
 from kdp_lerobot.policy import KDPConfig
 from kdp_lerobot.policy.configuration_kdp import driving_features
+from kdp_lerobot.policy.gate import HOLD_ACCEL
 from kdp_lerobot.policy.modeling_kdp import KDPPolicy
 
 SAMPLE = Path(__file__).resolve().parent.parent / "datasets" / "kdp_driving_sample"
@@ -24,7 +25,8 @@ SPEED, ACCEL = spec.STATE_NAMES.index("speed"), spec.ACTION_NAMES.index("accel")
 def gated_policy(**kwargs) -> KDPPolicy:
     torch.manual_seed(0)
     policy = KDPPolicy(KDPConfig(device="cpu", **driving_features(), **TINY, start_gate=True, **kwargs)).eval()
-    policy.model.gate.set_thresholds(standing_speed=-0.9, hold_accel=0.1, start_accel=kwargs.get("start_gate_start"))
+    # normalized accelerator = raw + 0.1: the cap (raw 0) is 0.1, a forced start of raw 0.3 is 0.4
+    policy.model.gate.set_normalization(standing_speed=-0.9, accel_scale=1.0, accel_shift=0.1)
     return policy
 
 
@@ -75,7 +77,9 @@ def test_gate_start_accel_forces_a_permitted_start(monkeypatch):
     monkeypatch.setattr(policy.model.gate, "logit", lambda obs: torch.full((len(obs),), 5.0))
     monkeypatch.setattr(policy, "_policy_action", lambda batch, noise, generator: torch.tensor([[0.0, -0.5]]))
     policy.reset()
-    assert float(policy.select_action(normalized_obs([-1.0]))[0, ACCEL]) == pytest.approx(0.3)
+    assert float(policy.select_action(normalized_obs([-1.0]))[0, ACCEL]) == pytest.approx(0.4)
+    policy.config.start_gate_start = 0.5  # the config's raw value is read at each decision
+    assert float(policy.select_action(normalized_obs([-1.0]))[0, ACCEL]) == pytest.approx(0.6)
 
 
 def test_gate_without_veto_only_starts(monkeypatch):
@@ -85,7 +89,7 @@ def test_gate_without_veto_only_starts(monkeypatch):
     policy.reset()
     first, second = (policy.select_action(normalized_obs([-1.0, -1.0])) for _ in range(2))
     assert first[:, ACCEL].tolist() == pytest.approx([0.8, -0.5]), "no cap before the gate permits a start"
-    assert second[:, ACCEL].tolist() == pytest.approx([0.8, 0.3]), "then at least the start accelerator"
+    assert second[:, ACCEL].tolist() == pytest.approx([0.8, 0.4]), "then at least the start accelerator"
 
 
 def test_untrained_gate_refuses_to_drive():
@@ -141,9 +145,10 @@ def test_kdp_gate_trains_the_gate_and_keeps_the_policy(tiny_checkpoint, tmp_path
     state[0, SPEED] = 0.5 / spec.MAX_SPEED
     pre = actor.pre({"observation.state": state, "observation.environment_state": torch.zeros(1, spec.LIDAR_RAYS)})
     assert float(gate.standing_speed) == pytest.approx(float(pre["observation.state"][0, SPEED]))
-    action = torch.zeros(1, 2)
-    action[0, ACCEL] = gate.hold_accel
-    assert float(actor.post(action)[0, ACCEL]) == pytest.approx(0.0, abs=1e-6)
+    action = torch.zeros(2, 2)
+    action[0, ACCEL], action[1, ACCEL] = gate.normalized_accel(HOLD_ACCEL), gate.normalized_accel(0.25)
+    assert actor.post(action)[:, ACCEL].tolist() == pytest.approx([0.0, 0.25], abs=1e-6), \
+        "the gate's accelerator map is the inverse of the checkpoint's postprocessor"
     standing = {"agent_pos": np.zeros(spec.STATE_DIM, np.float32), "environment_state": np.ones(spec.LIDAR_RAYS, np.float32)}
     actor.reset([0])
     assert np.all(np.isfinite(actor.act([None], [standing])))

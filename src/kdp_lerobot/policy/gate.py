@@ -9,27 +9,30 @@ them at about 0.86. The gate is that classifier, kept inside the policy:
   denoising loss, a shared encoder did not learn the decision) and a linear head on its scene
   encoding, giving p(start) for the observation history the policy reads;
 * where the ego stands (its normalized speed below ``standing_speed``), the executed accelerator is
-  capped at ``hold_accel`` (no throttle) until p(start) >= ``start_gate_threshold`` held for
+  capped at :data:`HOLD_ACCEL` (no throttle) until p(start) >= ``start_gate_threshold`` held for
   ``start_gate_frames`` decisions in a row: one confident frame in a long wait is not enough, as
   with temporal ensembling. Once permitted, the policy's own action is executed (or, with
   ``start_gate_start``, at least that accelerator); with ``start_gate_veto=False`` nothing is
   capped, and the gate only starts a standing ego it has said "start" for.
 
 ``kdp-gate`` (:mod:`kdp_lerobot.training.gate`) trains it on an existing checkpoint's data and sets
-the two thresholds from the checkpoint's normalization; a gate that was never trained refuses to
-drive.
+the standing speed and the accelerator's (affine) normalization from the checkpoint's processors, so
+the capped and the forced accelerator follow the config's raw values; a gate that was never
+trained refuses to drive.
 """
 
 from __future__ import annotations
 
 import copy
-import math
 
 import torch
 from torch import Tensor, nn
 
 from .configuration_kdp import KDPConfig
 from .denoiser import KDPDenoiser
+
+#: The capped accelerator of a standing ego, raw: no throttle (kdp-train's go-or-wait "hold").
+HOLD_ACCEL = 0.0
 
 
 def encoder_config(config: KDPConfig) -> KDPConfig:
@@ -62,10 +65,12 @@ class StartGate(nn.Module):
         self.speed_index, self.accel_index = speed_index, accel_index
         self.encoder = KDPDenoiser(encoder_config(config), obs_dim, action_dim)
         self.head = nn.Linear(config.n_emb, 1)
-        # Normalized units, set by kdp-gate from the checkpoint's statistics (NaN: never trained).
+        # Set by kdp-gate from the checkpoint's processors (NaN: never trained): the standing speed in
+        # normalized units, and the accelerator's map raw -> normalized (a * scale + shift), so that
+        # the config's raw accelerators are converted at each decision rather than stored twice.
         self.register_buffer("standing_speed", torch.tensor(float("nan")))
-        self.register_buffer("hold_accel", torch.tensor(float("nan")))
-        self.register_buffer("start_accel", torch.tensor(float("nan")))
+        self.register_buffer("accel_scale", torch.tensor(float("nan")))
+        self.register_buffer("accel_shift", torch.tensor(float("nan")))
 
     def logit(self, obs: Tensor) -> Tensor:
         """obs [B, n_obs, obs_dim] (normalized, as the denoiser reads it) -> the logit of a start [B]."""
@@ -73,13 +78,18 @@ class StartGate(nn.Module):
 
     @property
     def trained(self) -> bool:
-        return bool(torch.isfinite(self.standing_speed)) and bool(torch.isfinite(self.hold_accel))
+        return all(bool(torch.isfinite(b)) for b in (self.standing_speed, self.accel_scale, self.accel_shift))
 
-    def set_thresholds(self, standing_speed: float, hold_accel: float, start_accel: float | None) -> None:
-        """The standing speed and the capped / forced accelerator, in the policy's normalized units."""
+    def set_normalization(self, standing_speed: float, accel_scale: float, accel_shift: float) -> None:
+        """The standing speed in the policy's normalized units, and its accelerator normalization
+        (normalized = raw * accel_scale + accel_shift)."""
         self.standing_speed.fill_(standing_speed)
-        self.hold_accel.fill_(hold_accel)
-        self.start_accel.fill_(float("nan") if start_accel is None else start_accel)
+        self.accel_scale.fill_(accel_scale)
+        self.accel_shift.fill_(accel_shift)
+
+    def normalized_accel(self, raw: float) -> Tensor:
+        """A raw accelerator in the policy's normalized units."""
+        return raw * self.accel_scale + self.accel_shift
 
     def standing(self, state: Tensor) -> Tensor:
         """[B] whether the ego of each normalized ``observation.state`` row [B, state_dim] stands."""
@@ -103,9 +113,10 @@ class StartGate(nn.Module):
         a = action[:, self.accel_index]
         hold = standing & (run < cfg.start_gate_frames)
         if cfg.start_gate_veto:
-            action[:, self.accel_index] = torch.where(hold, torch.minimum(a, self.hold_accel.to(a.dtype)), a)
-        if not math.isnan(float(self.start_accel)):
-            start = standing & ~hold
-            a = action[:, self.accel_index]
-            action[:, self.accel_index] = torch.where(start, torch.maximum(a, self.start_accel.to(a.dtype)), a)
+            cap = self.normalized_accel(HOLD_ACCEL).to(a.dtype)
+            action[:, self.accel_index] = torch.where(hold, torch.minimum(a, cap), a)
+        if cfg.start_gate_start is not None:
+            start, a = standing & ~hold, action[:, self.accel_index]
+            floor = self.normalized_accel(cfg.start_gate_start).to(a.dtype)
+            action[:, self.accel_index] = torch.where(start, torch.maximum(a, floor), a)
         return action, run

@@ -8,9 +8,10 @@ and its label starts it or holds it (``kdp-train``'s go-or-wait labels, ``decisi
 with the observation history the policy reads; minibatches hold both labels in equal shares;
 binary cross-entropy, AdamW. The policy's own weights, config and processors are copied unchanged;
 the written ``pretrained_model`` has ``start_gate=true`` and loads wherever the checkpoint did
-(kdp-benchmark, lerobot-eval). The gate's standing speed (``decision_labels``' 0.5 m/s) and its
-capped accelerator (0, no throttle) are stored in the policy's normalized units, read from the
-checkpoint's own normalization. ``--policy-option key=value`` sets the gate's config fields
+(kdp-benchmark, lerobot-eval). The gate's standing speed (``decision_labels``' 0.5 m/s) and the
+accelerator's normalization are stored in the policy's normalized units, read from the checkpoint's
+own processors; the capped (no throttle) and the forced accelerator (``start_gate_start``) are
+converted from the config at each decision. ``--policy-option key=value`` sets the gate's config fields
 (``start_gate_threshold``, ``start_gate_frames``, ``start_gate_start``, ``start_gate_veto``).
 """
 
@@ -30,10 +31,10 @@ from kdp_lerobot import spec
 GATE_FIELDS = ("start_gate_threshold", "start_gate_frames", "start_gate_start", "start_gate_veto")
 
 
-def normalized_thresholds(actor, standing_speed: float, hold_accel: float, start_accel: float | None):
-    """The standing speed (m/s) and the accelerators (raw) in the policy's normalized units, by its
-    own processors: the preprocessor maps a state row, the postprocessor's inverse the accelerator
-    (its map is affine: two points give it)."""
+def normalization(actor, standing_speed: float) -> tuple[float, float, float]:
+    """The standing speed (m/s) in the policy's normalized units, and its accelerator map raw ->
+    normalized (scale, shift), by its own processors: the preprocessor maps a state row, the
+    postprocessor's inverse the accelerator (its map is affine: two points give it)."""
     import torch
 
     state = torch.zeros(1, spec.STATE_DIM)
@@ -47,10 +48,7 @@ def normalized_thresholds(actor, standing_speed: float, hold_accel: float, start
     if a1 == a0:
         raise ValueError("the checkpoint's action normalization maps every accelerator to one value")
 
-    def to_norm(raw):
-        return None if raw is None else (raw - a0) / (a1 - a0)
-
-    return speed, to_norm(hold_accel), to_norm(start_accel)
+    return speed, 1.0 / (a1 - a0), -a0 / (a1 - a0)
 
 
 def train_gate(policy_path: str, dataset_root: str, output_dir: str, steps: int = 2000, batch_size: int = 256,
@@ -60,10 +58,9 @@ def train_gate(policy_path: str, dataset_root: str, output_dir: str, steps: int 
     from tqdm import tqdm
 
     from kdp_lerobot.evaluation.benchmark import load_policy_actor
-    from kdp_lerobot.policy.gate import make_start_gate
+    from kdp_lerobot.policy.gate import HOLD_ACCEL, make_start_gate
 
-    from .inmemory import (DECISION_HOLD, DECISION_STANDING_SPEED, WindowSampler, decision_labels,
-                           load_columns)
+    from .inmemory import DECISION_STANDING_SPEED, WindowSampler, decision_labels, load_columns
 
     out = Path(output_dir)
     if out.exists():
@@ -93,8 +90,8 @@ def train_gate(policy_path: str, dataset_root: str, output_dir: str, steps: int 
     sampler.stratify_by(label.long())  # start and hold in equal shares
     torch.manual_seed(seed)
     gate = make_start_gate(cfg)
-    speed, hold, start = normalized_thresholds(actor, DECISION_STANDING_SPEED, DECISION_HOLD, cfg.start_gate_start)
-    gate.set_thresholds(speed, hold, start)
+    speed, scale, shift = normalization(actor, DECISION_STANDING_SPEED)
+    gate.set_normalization(speed, scale, shift)
     opt = torch.optim.AdamW(gate.parameters(), lr=lr, weight_decay=1e-3)
     gen = torch.Generator().manual_seed(seed)
     log, t0 = [], time.perf_counter()
@@ -128,8 +125,8 @@ def train_gate(policy_path: str, dataset_root: str, output_dir: str, steps: int 
         shutil.copy(trained, ckpt / trained.name)
     record = {"policy": str(policy_path), "dataset_root": str(dataset_root), "steps": steps, "batch_size": batch_size,
               "lr": lr, "seed": seed, "options": options, "frames": counts,
-              "standing_speed_mps": DECISION_STANDING_SPEED, "hold_accel": DECISION_HOLD,
-              "normalized": {"standing_speed": speed, "hold_accel": hold, "start_accel": start}, "log": log}
+              "standing_speed_mps": DECISION_STANDING_SPEED, "hold_accel": HOLD_ACCEL,
+              "normalized": {"standing_speed": speed, "accel_scale": scale, "accel_shift": shift}, "log": log}
     (ckpt / "kdp_gate.json").write_text(json.dumps(record, indent=1))
     tmp.rename(out)
     return out / "pretrained_model"
