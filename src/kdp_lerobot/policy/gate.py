@@ -24,6 +24,7 @@ trained refuses to drive.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
@@ -95,9 +96,12 @@ class StartGate(nn.Module):
         """[B] whether the ego of each normalized ``observation.state`` row [B, state_dim] stands."""
         return state[:, self.speed_index] < self.standing_speed
 
-    def apply(self, obs: Tensor, state: Tensor, action: Tensor, run: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Gate the normalized actions [B, A] of one decision. ``run`` [B]: each env's count of
-        consecutive standing decisions with p(start) >= threshold so far (None: a new episode).
+    def apply(self, history: Callable[[], Tensor], state: Tensor, action: Tensor,
+              run: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Gate the normalized actions [B, A] of one decision. ``history()``: the normalized
+        observation history [B, n_obs, obs_dim] as the denoiser reads it, built only when an ego
+        stands; ``state`` [B, state_dim]: the current normalized state. ``run`` [B]: each env's count
+        of consecutive standing decisions with p(start) >= threshold so far (None: a new episode).
         Returns the executed actions and the new counts."""
         if not self.trained:
             raise ValueError("this policy's start gate was never trained (start_gate=True without kdp-gate): "
@@ -105,7 +109,7 @@ class StartGate(nn.Module):
         cfg = self.config
         standing = self.standing(state)
         with torch.inference_mode():
-            p_start = torch.sigmoid(self.logit(obs)) if bool(standing.any()) else torch.zeros(len(state))
+            p_start = torch.sigmoid(self.logit(history())) if bool(standing.any()) else torch.zeros(len(state))
         go = standing & (p_start >= cfg.start_gate_threshold)
         run = torch.zeros(len(state), dtype=torch.long) if run is None else run
         run = torch.where(go, run + 1, torch.zeros_like(run))

@@ -375,9 +375,9 @@ class KDPPolicy(PreTrainedPolicy):
         gate = self.model.gate
         if gate is None:
             return action
-        history = self._history()
-        state_now = history[OBS_STATE][:, -1]
-        action, self._gate_run = gate.apply(self.model.build_obs(history), state_now, action, self._gate_run)
+        state_now = self._queues[OBS_STATE][-1]  # the current frame ends the history
+        action, self._gate_run = gate.apply(lambda: self.model.build_obs(self._history()), state_now, action,
+                                            self._gate_run)
         return action
 
     def _policy_action(self, batch: dict[str, Tensor], noise: Tensor | None, generator: Generators) -> Tensor:
