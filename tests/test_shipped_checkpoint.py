@@ -44,6 +44,7 @@ def test_shipped_checkpoint_is_the_documented_model(shipped_vs_random):
     assert (actor.config.expert_hidden_dim, actor.config.shared_expert_hidden_dim) == (128, 256)
     assert actor.config.temporal_ensemble_coeff == 0.01 and actor.policy._ensembler is not None
     assert actor.config.noise_scheduler_type == "DDIM" and actor.config.num_inference_steps == 10
+    assert actor.policy.model.gate is not None and actor.policy.model.gate.trained  # the start gate
 
 
 def test_shipped_checkpoint_samples_as_measured(shipped_checkpoint):
@@ -72,6 +73,29 @@ def test_shipped_checkpoint_records_the_documented_training(shipped_checkpoint):
     assert run["stratify"] is True and run["ema_decay"] == 0.999 and run["init_from"] is None
     assert (run["brake_weight"], run["brake_threshold"], run["history_noise"]) == (2.0, -0.5, 0.0)
     assert run["episodes"] == 950 and run["brake_frames"] > 0
+
+
+def test_shipped_checkpoint_is_the_previous_policy_with_a_start_gate(shipped_checkpoint):
+    """docs/results.md, "The shipped checkpoint": the checkpoint shipped 2026-12-21 to 24
+    (``checkpoints/kdp_small_bw2``) with a start gate that only starts, written by the recipe's
+    ``kdp-gate`` command; the policy's own weights are byte-identical."""
+    import json
+
+    from safetensors.torch import load_file
+
+    from kdp_lerobot.policy.configuration_kdp import KDPConfig
+
+    cfg = KDPConfig.from_pretrained(str(shipped_checkpoint))
+    assert cfg.start_gate and not cfg.start_gate_veto and cfg.start_gate_start == 0.25
+    assert (cfg.start_gate_threshold, cfg.start_gate_frames) == (0.5, 3)
+    record = json.loads((shipped_checkpoint / "kdp_gate.json").read_text())
+    assert (record["policy"], record["dataset_root"]) == ("checkpoints/kdp_small_bw2", "outputs/kdp_driving_smooth")
+    assert (record["steps"], record["seed"]) == (1000, 0)
+    previous = shipped_checkpoint.parent / "kdp_small_bw2"
+    before, after = load_file(str(previous / "model.safetensors")), load_file(str(shipped_checkpoint / "model.safetensors"))
+    assert set(after) - set(before) and all(k.startswith("model.gate.") for k in set(after) - set(before))
+    assert all((before[k] == after[k]).all() for k in before), "the policy's weights are the previous checkpoint's"
+    assert (previous / "kdp_train.json").read_text() == (shipped_checkpoint / "kdp_train.json").read_text()
 
 
 def test_shipped_checkpoint_drives_far_better_than_random(shipped_vs_random):
