@@ -17,6 +17,9 @@ observation history spread their first ``a2`` (10th, 50th and 90th percentile, t
 0.05: what the policy might have done instead). Rows start at ``--from-s`` metres and come every
 ``--every`` decisions; the last row is the end of the episode. A last table averages both
 accelerators over every decision of the episode, apart for decisions with and without a leader.
+A checkpoint with a start gate (``start_gate``) adds the gate's p(start) to every row where the ego
+stands ("-" where it moves and the gate is not asked), and the last table the standing decisions'
+mean p(start) and the share at or above the gate's threshold.
 
 With ``--dataset-root``: how often the dataset's labels brake hard (``a2`` below -0.5 and below
 -0.9), per scenario: the share of frames a policy sees such a label in, and how many of the hard
@@ -52,6 +55,7 @@ def trace(args) -> None:
                               temporal_ensemble_coeff=args.temporal_ensemble_coeff)
     expert = ExpertActor("smooth")
     env = make_env(spec.env_id(args.scenario), actor)
+    gate_p = trace_gate(actor)  # the gate's p(start) of the last decision, where it was asked
     actor.reset([args.seed])
     obs, _ = env.reset(seed=args.seed)
     print(f"{args.policy} in {args.scenario}, seed {args.seed}\n")
@@ -63,17 +67,25 @@ def trace(args) -> None:
         print(f"The ego drives route {ego_route}; it meets {meets}.\n")
     cars_col = f" cars within {args.cars:g} m: route, s (m), speed (m/s), stops in (m) |" if args.cars else ""
     samples_col = f" {args.samples} samples' a2: p10, p50, p90, share > 0.05 |" if args.samples else ""
-    print(f"| step | s (m) | speed (m/s) | leader: gap (m), speed (m/s) | policy a2 | expert a2 |{samples_col}{cars_col}")
-    print("|---|---|---|---|---|---|" + ("---|" if args.samples else "") + ("---|" if args.cars else ""))
+    gate_col = " gate p(start) |" if gate_p is not None else ""
+    print(f"| step | s (m) | speed (m/s) | leader: gap (m), speed (m/s) | policy a2 | expert a2 |{gate_col}{samples_col}{cars_col}")
+    print("|---|---|---|---|---|---|" + ("---|" if gate_p is not None else "") + ("---|" if args.samples else "")
+          + ("---|" if args.cars else ""))
     step, done, row = 0, False, None
     pairs = {"no leader": [], "a leader": []}  # (policy a2, expert a2) of every decision
+    standing_p = []  # the gate's p(start) at every decision where the ego stood
     while not done:
         label = expert.act([env], [obs])[0]
+        if gate_p is not None:
+            gate_p.clear()
         action = actor.act([env], [obs])[0]
         scene = env.unwrapped.scene()
         gap, v_lead = scene.leader()
         row = (f"| {step} | {scene.ego.s:.1f} | {scene.ego.speed:.2f} | "
                f"{'-' if np.isinf(gap) else f'{gap:.1f}, {v_lead:.2f}'} | {action[1]:+.2f} | {label[1]:+.2f} |")
+        if gate_p is not None:
+            row += f" {gate_p[0]:.2f} |" if gate_p else " - |"
+            standing_p.extend(gate_p)
         cars = f" {nearby_cars(traffic, env.unwrapped.ego.pos, args.cars)} |" if args.cars else ""
         pairs["no leader" if np.isinf(gap) else "a leader"].append((action[1], label[1]))
         if scene.ego.s >= args.from_s and step % args.every == 0:
@@ -97,7 +109,31 @@ def trace(args) -> None:
         if got:
             policy_a2, expert_a2 = np.mean(got, axis=0)
             print(f"| {name} | {len(got)} | {policy_a2:+.3f} | {expert_a2:+.3f} |")
+    if standing_p:
+        threshold = actor.policy.config.start_gate_threshold
+        print(f"\nthe start gate at the {len(standing_p)} standing decisions: mean p(start) {np.mean(standing_p):.3f}, "
+              f"{np.mean(np.array(standing_p) >= threshold):.2f} of them at or above its threshold {threshold:g}")
     env.close()
+
+
+def trace_gate(actor) -> list[float] | None:
+    """Wrap the policy's start gate (if it has one) so that each decision's p(start) of the first
+    env lands in the returned list (empty where no ego stood and the gate was not asked)."""
+    import torch
+
+    gate = getattr(getattr(actor.policy, "model", None), "gate", None)
+    if gate is None:
+        return None
+    seen: list[float] = []
+    logit = gate.logit
+
+    def traced(obs):
+        out = logit(obs)
+        seen.append(float(torch.sigmoid(out[0])))
+        return out
+
+    gate.logit = traced
+    return seen
 
 
 def fresh_samples(actor, k: int, seed: int) -> np.ndarray:
