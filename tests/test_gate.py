@@ -48,6 +48,24 @@ def test_gate_config_validation(kwargs, message):
         KDPConfig(device="cpu", **driving_features(), start_gate=True, **kwargs)
 
 
+def test_gate_does_not_read_its_masked_state_indices():
+    policy = gated_policy(start_gate_masked_state_indices=[8, 10, 12])  # the accelerator history
+    gate = policy.model.gate
+    obs = policy.model.build_obs({k: v.unsqueeze(1).expand(-1, policy.config.n_obs_steps, -1)
+                                  for k, v in normalized_obs([-1.0, -1.0]).items()})
+    history, speed = obs.clone(), obs.clone()
+    history[1, :, [8, 10, 12]] = -1.0  # env 1 was braking
+    speed[1, :, SPEED] = 0.5
+    with torch.no_grad():
+        base, other_history, other_speed = gate.logit(obs), gate.logit(history), gate.logit(speed)
+    assert torch.equal(base, other_history), "the masked accelerator history changes nothing"
+    assert base[1] != other_speed[1], "an unmasked state feature does"
+    with pytest.raises(ValueError, match="start_gate_masked_state_indices .* outside"):
+        gated_policy(start_gate_masked_state_indices=[spec.STATE_DIM])
+    with pytest.raises(ValueError, match="start_gate_masked_state_indices must be distinct"):
+        KDPConfig(device="cpu", **driving_features(), start_gate=True, start_gate_masked_state_indices=[8, 8])
+
+
 def test_no_gate_by_default_and_no_gate_weights():
     policy = KDPPolicy(KDPConfig(device="cpu", **driving_features(), **TINY))
     assert policy.model.gate is None and not any(".gate." in k for k in policy.state_dict())

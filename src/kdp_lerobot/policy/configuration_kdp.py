@@ -315,6 +315,11 @@ class KDPConfig(PreTrainedConfig):
     #: With the gate: cap the accelerator until a start is permitted. False (needs
     #: ``start_gate_start``): never cap, only start a standing ego the gate has said "start" for.
     start_gate_veto: bool = True
+    #: Indices of ``observation.state`` the gate does not read, beyond ``masked_state_indices``
+    #: (set to 0 after normalization, in kdp-gate's training and at inference). ``[8, 10, 12]`` hides
+    #: the ego's last three accelerator commands: on expert frames a braking history predicts a hold
+    #: almost perfectly, so a gate that reads it says "hold" to a policy that froze itself.
+    start_gate_masked_state_indices: list[int] = field(default_factory=list)
 
     # ----------------------------------------------------------------------------------------------
     # Training presets (used by lerobot-train unless --use_policy_training_preset=false). The batch
@@ -345,9 +350,10 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(f"n_obs_steps must be >= 1. Got {self.n_obs_steps}.")
         if isinstance(self.obs_stride, bool) or not isinstance(self.obs_stride, int) or self.obs_stride < 1:
             raise ValueError(f"obs_stride must be an integer >= 1. Got {self.obs_stride!r}.")
-        masked = list(self.masked_state_indices)
-        if any(not isinstance(i, int) or isinstance(i, bool) or i < 0 for i in masked) or len(set(masked)) != len(masked):
-            raise ValueError(f"masked_state_indices must be distinct integers >= 0. Got {self.masked_state_indices!r}.")
+        for name in ("masked_state_indices", "start_gate_masked_state_indices"):
+            masked = list(getattr(self, name))
+            if any(not isinstance(i, int) or isinstance(i, bool) or i < 0 for i in masked) or len(set(masked)) != len(masked):
+                raise ValueError(f"{name} must be distinct integers >= 0. Got {getattr(self, name)!r}.")
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1. Got {self.horizon}.")
         if self.n_action_steps < 1:
@@ -560,14 +566,16 @@ class KDPConfig(PreTrainedConfig):
         if brake_dim is not None and self.action_feature is not None and brake_dim >= self.action_feature.shape[0]:
             raise ValueError(f"temporal_ensemble_brake_dim={brake_dim} is outside the action "
                              f"({self.action_feature.shape[0]} values).")
-        if self.masked_state_indices:
+        for name in ("masked_state_indices", "start_gate_masked_state_indices"):
+            indices = getattr(self, name)
+            if not indices:
+                continue
             state = self.robot_state_feature
             if state is None:
-                raise ValueError("masked_state_indices needs an 'observation.state' input feature.")
-            outside = [i for i in self.masked_state_indices if i >= state.shape[0]]
+                raise ValueError(f"{name} needs an 'observation.state' input feature.")
+            outside = [i for i in indices if i >= state.shape[0]]
             if outside:
-                raise ValueError(f"masked_state_indices {outside} are outside observation.state "
-                                 f"({state.shape[0]} values).")
+                raise ValueError(f"{name} {outside} are outside observation.state ({state.shape[0]} values).")
         if self.lidar_encoder == "ring":
             lidar = self.env_state_feature
             if lidar is None:

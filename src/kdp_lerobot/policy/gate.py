@@ -53,17 +53,25 @@ def make_start_gate(config: KDPConfig) -> StartGate:
     if state is None or state.shape[0] != spec.STATE_DIM:
         raise ValueError(f"start_gate reads the ego's speed from the driving env's observation.state "
                          f"({spec.STATE_DIM} values); this policy's is {None if state is None else state.shape[0]}")
+    outside = [i for i in config.start_gate_masked_state_indices if i >= spec.STATE_DIM]
+    if outside:
+        raise ValueError(f"start_gate_masked_state_indices {outside} are outside observation.state ({spec.STATE_DIM} values)")
+    keys = list(config.observation_features)
+    state_offset = sum(config.observation_features[k].shape[0] for k in keys[:keys.index("observation.state")])
+    masked = [state_offset + i for i in config.start_gate_masked_state_indices]
     return StartGate(config, config.observation_dim, config.action_feature.shape[0], spec.STATE_NAMES.index("speed"),
-                     spec.ACTION_NAMES.index("accel"))
+                     spec.ACTION_NAMES.index("accel"), masked)
 
 
 class StartGate(nn.Module):
     """p(start) of a standing ego from its normalized observation history, and the gating rule."""
 
-    def __init__(self, config: KDPConfig, obs_dim: int, action_dim: int, speed_index: int, accel_index: int):
+    def __init__(self, config: KDPConfig, obs_dim: int, action_dim: int, speed_index: int, accel_index: int,
+                 masked_obs_indices: list[int] | None = None):
         super().__init__()
         self.config = config
         self.speed_index, self.accel_index = speed_index, accel_index
+        self.masked_obs_indices = list(masked_obs_indices or [])  # columns of obs the gate does not read
         self.encoder = KDPDenoiser(encoder_config(config), obs_dim, action_dim)
         self.head = nn.Linear(config.n_emb, 1)
         # Set by kdp-gate from the checkpoint's processors (NaN: never trained): the standing speed in
@@ -75,6 +83,9 @@ class StartGate(nn.Module):
 
     def logit(self, obs: Tensor) -> Tensor:
         """obs [B, n_obs, obs_dim] (normalized, as the denoiser reads it) -> the logit of a start [B]."""
+        if self.masked_obs_indices:
+            obs = obs.clone()
+            obs[..., self.masked_obs_indices] = 0.0
         return self.head(self.encoder.scene_encoding(self.encoder.encode_obs(obs)))[:, 0]
 
     @property

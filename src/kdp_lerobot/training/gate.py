@@ -12,7 +12,8 @@ the written ``pretrained_model`` has ``start_gate=true`` and loads wherever the 
 accelerator's normalization are stored in the policy's normalized units, read from the checkpoint's
 own processors; the capped (no throttle) and the forced accelerator (``start_gate_start``) are
 converted from the config at each decision. ``--policy-option key=value`` sets the gate's config fields
-(``start_gate_threshold``, ``start_gate_frames``, ``start_gate_start``, ``start_gate_veto``).
+(``start_gate_threshold``, ``start_gate_frames``, ``start_gate_start``, ``start_gate_veto``,
+``start_gate_masked_state_indices``).
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ import numpy as np
 from kdp_lerobot import spec
 
 #: The config fields of the gate that --policy-option may set.
-GATE_FIELDS = ("start_gate_threshold", "start_gate_frames", "start_gate_start", "start_gate_veto")
+GATE_FIELDS = ("start_gate_threshold", "start_gate_frames", "start_gate_start", "start_gate_veto",
+               "start_gate_masked_state_indices")
 
 
 def normalization(actor, standing_speed: float) -> tuple[float, float, float]:
