@@ -280,6 +280,7 @@ def test_policy_actor_passes_each_envs_task_string(shipped_checkpoint, tmp_path)
 
     cfg = PreTrainedConfig.from_pretrained(str(shipped_checkpoint))
     cfg.router_input = "task"
+    cfg.start_gate = False  # random weights: an untrained start gate refuses to drive
     cfg.__post_init__()
     torch.manual_seed(0)  # random weights: only the plumbing is under test
     KDPPolicy(cfg).save_pretrained(tmp_path)
