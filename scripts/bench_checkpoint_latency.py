@@ -5,6 +5,8 @@
 Median wall time of one ``select_action`` (+ pre/post-processors) on one observation, for DDPM-100
 and DDIM-10, on observations of an expert drive through each scenario. Random weights route the 8
 action tokens of a call to ~6.5 distinct experts; a trained router is what this measures.
+``--standing`` keeps only the observations where the ego stands (below the start gate's 0.5 m/s):
+the decisions where a gated checkpoint also runs its start gate.
 """
 
 from __future__ import annotations
@@ -20,19 +22,28 @@ from kdp_lerobot.evaluation.benchmark import PolicyActor, make_env
 from kdp_lerobot.expert import RuleExpert
 
 
-def observations(n_per_scenario: int, actor=None) -> list[dict]:
+def observations(n_per_scenario: int, actor=None, standing: bool = False) -> list[dict]:
     """Observations along expert drives, from envs with the LiDAR the actor's policy was trained on
-    (the plain LiDAR without an actor)."""
+    (the plain LiDAR without an actor); with ``standing``, only those of a standing ego (expert drives
+    over further seeds until each scenario has ``n_per_scenario`` of them, or 20 episodes were driven)."""
+    from kdp_lerobot.training.inmemory import DECISION_STANDING_SPEED
+
     out, expert = [], RuleExpert()
     for sc in spec.SCENARIOS:
         env = make_env(spec.env_id(sc), actor)
         obs, _ = env.reset(seed=123)
-        for i in range(n_per_scenario * 5):
+        kept, episodes, i = 0, 1, 0
+        while kept < n_per_scenario and (i < n_per_scenario * 5 or standing) and episodes <= 20:
             obs, _, term, trunc, _ = env.step(expert.act(env))
-            if i % 5 == 0:
+            if (spec.ego_speed(obs["agent_pos"]) < DECISION_STANDING_SPEED) if standing else i % 5 == 0:
                 out.append(obs)
+                kept += 1
             if term or trunc:
                 obs, _ = env.reset()
+                episodes += 1
+            i += 1
+        if kept == 0:
+            raise RuntimeError(f"no observation of a standing ego in {episodes - 1} expert episodes of {sc}")
     return out
 
 
@@ -41,13 +52,15 @@ def main() -> None:
     p.add_argument("--policy", required=True)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--standing", action="store_true",
+                   help="only observations of a standing ego (where a start gate runs)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     obs = None
     rows = ["| sampler | ms per decision (median) | p90 |", "|---|---|---|"]
     for sched, steps in (("DDPM", 100), ("DDIM", 10)):
         actor = PolicyActor(args.policy, "cpu", {"noise_scheduler_type": sched, "num_inference_steps": steps})
-        obs = obs or observations(args.repeats // 3 + 1, actor)
+        obs = obs or observations(args.repeats // 3 + 1, actor, args.standing)
         times = []
         for i in range(args.repeats + 3):
             actor.reset()  # n_action_steps = 1: every call denoises
@@ -59,7 +72,8 @@ def main() -> None:
         rows.append(f"| {sched}-{steps} | {statistics.median(times) * 1e3:.1f} | {times[int(0.9 * len(times))] * 1e3:.1f} |")
         print(rows[-1], flush=True)
     print("\n".join(rows))
-    print(f"{args.threads} torch thread(s), {args.repeats} decisions each")
+    print(f"{args.threads} torch thread(s), {args.repeats} decisions each"
+          + (f", on {len(obs)} observations of a standing ego" if args.standing else ""))
 
 
 if __name__ == "__main__":
