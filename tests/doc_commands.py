@@ -132,6 +132,8 @@ def rules_markdown() -> str:
     rows.append(f"| every command but `kdp-record` | `KDP_MAX_EPISODE_STEPS={SHRUNK_EPISODE_STEPS}` in its environment "
                 "(caps every scenario's time limit; the recorder keeps only finished episodes, so it runs "
                 "with the real limits) |")
+    rows.append("| `scripts/bench_checkpoint_latency.py --standing` | the scenarios' own time limits (it times "
+                "observations of a standing ego, which the expert reaches only at the yield lines) |")
     rows.append(f"| a DAgger recording (`kdp-record` with `--policy`) | `KDP_MAX_EPISODE_STEPS={SHRUNK_DAGGER_EPISODE_STEPS}` (a DAgger "
                 "recording keeps every episode, and a barely trained policy would drive to the real limit) |")
     rows.append("| " + ", ".join(f"`{k}`" for k in PLACEHOLDERS) + f" | `{next(iter(PLACEHOLDERS.values()))}` |")
@@ -281,8 +283,15 @@ WRITE_FLAGS = ("--root", "--output-dir", "--output_dir", "--out")
 _PATH = re.compile(r"(?<![\w/.-])((?:outputs|docs|datasets)/[^\s'\";|&)]*)")
 
 
+#: Latency on observations of a standing ego: the expert stands only at the junctions' yield lines,
+#: which a capped episode never reaches (it drives until it finds one per scenario, a few seconds).
+STANDING = re.compile(r"scripts/bench_checkpoint_latency\.py[^\n]*--standing")
+
+
 def episode_limit(cmd: DocCommand) -> int | None:
     """The ``KDP_MAX_EPISODE_STEPS`` a command runs with (None: the scenarios' own limits)."""
+    if STANDING.search(cmd.text):
+        return None
     if phase(cmd) != 1:
         return SHRUNK_EPISODE_STEPS
     return SHRUNK_DAGGER_EPISODE_STEPS if re.search(r"\s--policy[ =]", cmd.text) else None
