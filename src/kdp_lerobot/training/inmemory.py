@@ -94,11 +94,14 @@ from kdp_lerobot import spec
 #: The kdp_train.json fields that define a run: ``--resume`` refuses to continue with other values.
 RUN_FIELDS = ("dataset_root", "repo_id", "policy_type", "overrides", "steps", "batch_size", "seed", "stratify",
               "ema_decay", "init_from", "brake_weight", "brake_threshold", "brake_min_speed", "history_noise",
-              "keyframe_weight", "keyframe_threshold", "hold_brake", "hold_brake_history")
+              "keyframe_weight", "keyframe_threshold", "hold_brake", "hold_brake_history", "init_stats")
 #: Values of RUN_FIELDS for a kdp_train.json written before the field existed.
 LEGACY_RUN_VALUES = {"ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
                      "brake_min_speed": 0.0, "history_noise": 0.0, "keyframe_weight": 1.0,
                      "keyframe_threshold": 0.3, "hold_brake": 0.0, "hold_brake_history": False}
+#: Where a run's normalization stats come from with ``--init-from``: the checkpoint's own (its weights were trained
+#: for them; the default) or the training dataset's (what kdp-train did before 2026-12-25, and lerobot-train does).
+INIT_STATS = ("checkpoint", "dataset")
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -490,12 +493,35 @@ def _normalized(value):
 
 def _check_same_run(saved: dict, wanted: dict) -> None:
     for field in RUN_FIELDS:
-        have, want = saved.get(field, LEGACY_RUN_VALUES.get(field)), wanted[field]
+        legacy = LEGACY_RUN_VALUES.get(field)
+        if field == "init_stats":  # before the field: an init took the dataset's stats
+            legacy = "dataset" if saved.get("init_from") else None
+        have, want = saved.get(field, legacy), wanted[field]
         if field == "dataset_root" and have is not None and Path(have).resolve() == Path(want).resolve():
             continue
         if _normalized(have) != _normalized(want):
             raise ValueError(f"--resume: {field} differs from the saved run's kdp_train.json: saved {have!r}, "
                              f"given {want!r}")
+
+
+def checkpoint_stats(path: str | Path) -> dict[str, dict[str, torch.Tensor]]:
+    """The normalization stats a pretrained_model's preprocessor holds ({feature: {stat: tensor}}), as
+    ``make_pre_post_processors(dataset_stats=...)`` takes them."""
+    from safetensors.torch import load_file
+
+    from kdp_lerobot.evaluation.checkpoint import CheckpointError
+
+    folder = Path(path)
+    steps = json.loads((folder / "policy_preprocessor.json").read_text())["steps"]
+    files = [st["state_file"] for st in steps if st.get("registry_name") == "normalizer_processor" and "state_file" in st]
+    if not files:
+        raise CheckpointError(f"--init-from {folder}: its preprocessor has no normalizer with saved stats "
+                              "(use --init-stats dataset)")
+    stats: dict[str, dict[str, torch.Tensor]] = {}
+    for key, value in load_file(str(folder / files[0])).items():
+        feature, stat = key.rsplit(".", 1)
+        stats.setdefault(feature, {})[stat] = value
+    return stats
 
 
 def load_init_weights(policy, path: str | Path, policy_type: str) -> None:
@@ -529,7 +555,8 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
           progress: bool = True, stratify: bool = False, ema_decay: float = 0.0, init_from: str | None = None,
           resume: bool = False, brake_weight: float = 1.0, brake_threshold: float = -0.5,
           brake_min_speed: float = 0.0, history_noise: float = 0.0, keyframe_weight: float = 1.0,
-          keyframe_threshold: float = 0.3, hold_brake: float = 0.0, hold_brake_history: bool = False) -> Path:
+          keyframe_threshold: float = 0.3, hold_brake: float = 0.0, hold_brake_history: bool = False,
+          init_stats: str | None = None) -> Path:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from tqdm import tqdm
@@ -560,13 +587,19 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
         raise ValueError("--hold-brake-history needs --hold-brake (the speed below which a brake is held)")
     if init_from is not None:
         init_from = str(Path(init_from).resolve())
+        init_stats = init_stats or "checkpoint"
+        if init_stats not in INIT_STATS:
+            raise ValueError(f"--init-stats must be one of {', '.join(INIT_STATS)}, got {init_stats!r}")
+    elif init_stats is not None:
+        raise ValueError(f"--init-stats {init_stats} needs --init-from (the checkpoint whose stats it names)")
     record = {"dataset_root": str(dataset_root), "repo_id": repo_id, "policy_type": policy_type,
               "overrides": overrides, "steps": steps, "batch_size": batch_size, "seed": seed, "stratify": stratify,
               "ema_decay": float(ema_decay), "init_from": init_from, "brake_weight": float(brake_weight),
               "brake_threshold": float(brake_threshold), "brake_min_speed": float(brake_min_speed),
               "history_noise": float(history_noise), "keyframe_weight": float(keyframe_weight),
               "keyframe_threshold": float(keyframe_threshold), "hold_brake": float(hold_brake),
-              "hold_brake_history": bool(hold_brake_history), "save_freq": save_freq, "log_freq": log_freq}
+              "hold_brake_history": bool(hold_brake_history), "init_stats": init_stats, "save_freq": save_freq,
+              "log_freq": log_freq}
     if resume:
         saved, resume_dir = saved_record(out)
         _check_same_run(saved, record)
@@ -601,7 +634,11 @@ def train(dataset_root: str, repo_id: str, policy_type: str, overrides: dict, st
     policy = make_policy(cfg, ds_meta=ds.meta)
     if init_from is not None and not resume:
         load_init_weights(policy, init_from, policy_type)
-    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    stats = ds.meta.stats
+    if init_stats == "checkpoint":  # the init's weights expect its own input scale (MIN_MAX shifts with the data)
+        # on --resume, the run's own saved copy of them: the init folder need not be there any more
+        stats = {**ds.meta.stats, **checkpoint_stats(resume_dir / "pretrained_model" if resume else init_from)}
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
     sampler = WindowSampler(columns, columns["episode_index"].numpy(), cfg.observation_delta_indices,
                             cfg.action_delta_indices, getattr(cfg, "drop_n_last_frames", 0) or 0)
     if stratify:
@@ -720,7 +757,7 @@ def _load_training_state(folder: Path, policy, optimizer, scheduler, gen, ema) -
 RUN_DEFAULTS = {"policy_type": "kdp", "policy": [], "steps": 10000, "batch_size": 64, "seed": 0, "stratify": False,
                 "ema_decay": 0.0, "init_from": None, "brake_weight": 1.0, "brake_threshold": -0.5,
                 "brake_min_speed": 0.0, "history_noise": 0.0, "keyframe_weight": 1.0, "keyframe_threshold": 0.3,
-                "hold_brake": 0.0, "hold_brake_history": False}
+                "hold_brake": 0.0, "hold_brake_history": False, "init_stats": None}
 
 
 def _interrupt(signum, frame):
@@ -754,7 +791,10 @@ def main(argv: list[str] | None = None) -> int:
                         "then hold the EMA weights. Default: 0 (off)")
     p.add_argument("--init-from", default=keep, metavar="PRETRAINED_MODEL",
                    help="start from this checkpoint's weights (same policy type and architecture) instead of a "
-                        "random init; normalization stats still come from --dataset-root")
+                        "random init")
+    p.add_argument("--init-stats", choices=INIT_STATS, default=keep,
+                   help="with --init-from: normalize with the checkpoint's stats (default; its weights were trained "
+                        "for them) or with --dataset-root's (as lerobot-train does when fine-tuning)")
     p.add_argument("--brake-weight", type=float, default=keep, metavar="W",
                    help="draw the frames whose recorded action brakes harder than --brake-threshold W times as "
                         "often as the others (within each task with --stratify); default: 1 (off)")
@@ -818,7 +858,7 @@ def main(argv: list[str] | None = None) -> int:
                          brake_threshold=run["brake_threshold"], brake_min_speed=run["brake_min_speed"],
                          history_noise=run["history_noise"], keyframe_weight=run["keyframe_weight"],
                          keyframe_threshold=run["keyframe_threshold"], hold_brake=run["hold_brake"],
-                         hold_brake_history=run["hold_brake_history"])
+                         hold_brake_history=run["hold_brake_history"], init_stats=run["init_stats"])
         finally:
             if in_main_thread:
                 signal.signal(signal.SIGTERM, previous)
