@@ -65,7 +65,8 @@ Options beyond ``lerobot-train``'s data path:
   after the processors (which keep only LeRobot's keys); lerobot-train has no such labels.
 - ``--init-from PATH``: start from a ``pretrained_model``'s weights (same policy type and
   architecture) instead of a random init, e.g. to fine-tune the previous DAgger round's policy;
-  normalization statistics still come from the new dataset.
+  it normalizes with the checkpoint's statistics, which its weights expect (``--init-stats
+  dataset``: the new dataset's, as lerobot-train does).
 
 Checkpoints are written to ``checkpoints/.tmp-<step>/`` and renamed into place, then ``last`` is
 repointed, so an interrupted run (Ctrl-C, SIGTERM, a kill) never leaves a half-written checkpoint
