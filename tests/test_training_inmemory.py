@@ -315,7 +315,6 @@ def test_resume_and_init_from_refuse_what_does_not_fit(tmp_path, capsys, one_thr
     assert not (tmp_path / "c").exists(), "a refused init writes nothing"
 
 
-
 def test_init_from_normalizes_with_the_checkpoints_stats_unless_told_the_datasets(tmp_path, capsys, one_thread):
     """The init's weights were trained for its own input scale: MIN_MAX stats shift with the data, and
     the shipped policy renormalized by a fine-tuning set's stats crashed 0.28 of its Intersection episodes."""
@@ -323,21 +322,21 @@ def test_init_from_normalizes_with_the_checkpoints_stats_unless_told_the_dataset
 
     from safetensors.torch import load_file, save_file
 
-    assert _tiny(tmp_path / "base", steps=1) == 0
-    init = tmp_path / "base" / "checkpoints" / "last" / "pretrained_model"
-    steps = json.loads((init / "policy_preprocessor.json").read_text())["steps"]
-    state_file = init / next(st["state_file"] for st in steps if st.get("registry_name") == "normalizer_processor")
-    stats = load_file(str(state_file))
-    dataset_max = stats["observation.state.max"].clone()
-    stats["observation.state.max"] = dataset_max + 1.0  # as if trained on other data
-    save_file(stats, str(state_file))
+    def normalizer_file(folder):
+        steps = json.loads((folder / "policy_preprocessor.json").read_text())["steps"]
+        return folder / next(st["state_file"] for st in steps if st.get("registry_name") == "normalizer_processor")
 
     def saved_state_max(run):
         folder = run / "checkpoints" / "last" / "pretrained_model"
-        steps = json.loads((folder / "policy_preprocessor.json").read_text())["steps"]
-        name = next(st["state_file"] for st in steps if st.get("registry_name") == "normalizer_processor")
         record = json.loads((folder / "kdp_train.json").read_text())
-        return load_file(str(folder / name))["observation.state.max"], record["init_stats"]
+        return load_file(str(normalizer_file(folder)))["observation.state.max"], record["init_stats"]
+
+    assert _tiny(tmp_path / "base", steps=1) == 0
+    init = tmp_path / "base" / "checkpoints" / "last" / "pretrained_model"
+    stats = load_file(str(normalizer_file(init)))
+    dataset_max = stats["observation.state.max"].clone()
+    stats["observation.state.max"] = dataset_max + 1.0  # as if trained on other data
+    save_file(stats, str(normalizer_file(init)))
 
     assert _tiny(tmp_path / "own", "--init-from", str(init), steps=1) == 0
     got, how = saved_state_max(tmp_path / "own")
@@ -349,6 +348,7 @@ def test_init_from_normalizes_with_the_checkpoints_stats_unless_told_the_dataset
     assert _tiny(tmp_path / "alone", "--init-stats", "dataset", steps=1) == 2
     assert "--init-stats dataset needs --init-from" in capsys.readouterr().err
     assert not (tmp_path / "alone").exists()
+
 
 # -- brake weighting, history noise ----------------------------------------------------------------
 def test_brake_weighting_draws_hard_brakes_more_often_within_each_task():
