@@ -189,6 +189,8 @@ def test_kdp_gate_refuses_bad_input_and_keeps_what_exists(tiny_checkpoint, tmp_p
     assert "no start-gate field" in error("--output-dir", str(tmp_path / "a"), "--policy-option", "n_layer=3")
     assert "start_gate_frames must be >= 1" in error("--output-dir", str(tmp_path / "b"),
                                                      "--policy-option", "start_gate_frames=0")
+    assert f"start_gate_masked_state_indices [{spec.STATE_DIM}] are outside observation.state" in error(
+        "--output-dir", str(tmp_path / "d"), "--policy-option", f"start_gate_masked_state_indices=[{spec.STATE_DIM}]")
     gated = tmp_path / "gated"
     assert main(["--policy", str(tiny_checkpoint), "--dataset-root", str(SAMPLE), "--output-dir", str(gated),
                  "--steps", "1", "--batch-size", "4"]) == 0
@@ -197,4 +199,4 @@ def test_kdp_gate_refuses_bad_input_and_keeps_what_exists(tiny_checkpoint, tmp_p
         main(["--policy", str(gated / "pretrained_model"), "--dataset-root", str(SAMPLE),
               "--output-dir", str(tmp_path / "c"), "--steps", "1"])
     assert "already has a start gate" in capsys.readouterr().err
-    assert not any((tmp_path / n).exists() for n in "abc")
+    assert not any((tmp_path / n).exists() for n in "abcd")

@@ -46,16 +46,14 @@ def encoder_config(config: KDPConfig) -> KDPConfig:
 
 
 def make_start_gate(config: KDPConfig) -> StartGate:
-    """The start gate of a driving-env policy config (its state and action layouts are the env's)."""
+    """The start gate of a driving-env policy config (its state and action layouts are the env's), whose
+    features ``KDPConfig.validate_features`` has checked (the masked state indices among them)."""
     from kdp_lerobot import spec
 
     state = config.robot_state_feature
     if state is None or state.shape[0] != spec.STATE_DIM:
         raise ValueError(f"start_gate reads the ego's speed from the driving env's observation.state "
                          f"({spec.STATE_DIM} values); this policy's is {None if state is None else state.shape[0]}")
-    outside = [i for i in config.start_gate_masked_state_indices if i >= spec.STATE_DIM]
-    if outside:
-        raise ValueError(f"start_gate_masked_state_indices {outside} are outside observation.state ({spec.STATE_DIM} values)")
     keys = list(config.observation_features)
     state_offset = sum(config.observation_features[k].shape[0] for k in keys[:keys.index("observation.state")])
     masked = [state_offset + i for i in config.start_gate_masked_state_indices]

@@ -79,6 +79,7 @@ def train_gate(policy_path: str, dataset_root: str, output_dir: str, steps: int 
         setattr(cfg, key, value)
     cfg.start_gate = True
     cfg.__post_init__()  # the gate's fields, validated
+    cfg.validate_features()  # and those that depend on the features (state indices)
     _, columns = load_columns(f"local/{Path(dataset_root).name}", dataset_root)
     label = decision_labels(columns["action"], columns["observation.state"])
     columns[spec.DECISION_KEY] = label  # what each drawn sample carries
