@@ -1,6 +1,7 @@
 """Can what the policy sees tell a start from a hold at a yield line? Classifiers against the policy.
 
     .venv/bin/python scripts/go_wait_probe.py --train-root outputs/data_smooth_r1x_doppler_rb --test-root outputs/dagger_doppler_rb2_e outputs/dagger_doppler_rb2_f --policy checkpoints/kdp_small --scenario Roundabout
+    .venv/bin/python scripts/go_wait_probe.py --decision brake --train-root outputs/kdp_driving_smooth --test-root outputs/dagger_smooth_r1_a --policy checkpoints/kdp_small
 
 The frames: a standing ego (below 0.5 m/s) in ``--scenario`` whose label starts it (``a2 >= 0.15``)
 or holds it (``a2 <= 0``), the labels of ``kdp-train``'s ``decision_loss_weight``, with the frame
@@ -9,6 +10,12 @@ policy's training data) and every score is read on the frames of ``--test-root``
 e.g. the next DAgger round's shards, that neither the classifiers nor the policy were trained on.
 "Onsets" are the test frames where the ego was not already accelerating (the last executed
 accelerator command <= 0.05): the decision itself, not its continuation.
+
+``--decision brake`` asks the same of a moving ego (at or above 0.5 m/s): does the label brake hard
+(``a2 <= -0.5``, the positive class) or not brake (``a2 >= 0``)? The policy's score is then the
+share of its plans whose first ``a2`` is at or below -0.5, and the onsets are the frames whose last
+executed accelerator is above -0.5 (the ego not yet braking hard): whether a separate classifier
+could tell the policy when to yield while it drives, as the start gate tells it when to go.
 
 The scorers, each giving a start frame a higher score than a hold frame when it can tell them apart:
 - ``policy``: the share of ``--samples`` plans, each from its own generator, whose first ``a2`` is
@@ -43,15 +50,35 @@ from kdp_lerobot import spec
 ONSET_ACCEL = 0.05  # the last executed accelerator at or below this: the ego was not yet starting
 
 
-def standing_frames(frames: dict[str, np.ndarray], scenario: str) -> tuple[np.ndarray, np.ndarray]:
+#: ``--decision brake``: a moving ego's label brakes hard at or below this, does not brake at or above 0.
+BRAKE_LABEL, NO_BRAKE_LABEL = -0.5, 0.0
+
+
+def brake_labels(a2: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """Per frame: 1 where a moving ego's label brakes hard, 0 where it does not brake, -1 otherwise
+    (standing, or a mild brake in between)."""
+    from kdp_lerobot.training.inmemory import DECISION_STANDING_SPEED
+
+    moving = spec.ego_speed(state) >= DECISION_STANDING_SPEED
+    out = np.full(len(a2), -1.0, dtype=np.float32)
+    out[moving & (a2 >= NO_BRAKE_LABEL)] = 0.0
+    out[moving & (a2 <= BRAKE_LABEL)] = 1.0
+    return out
+
+
+def standing_frames(frames: dict[str, np.ndarray], scenario: str, decision: str = "start") -> tuple[np.ndarray, np.ndarray]:
     """Indices of the frames of ``scenario`` whose label starts or holds a standing ego (kdp-train's
-    ``decision_labels``, the labels of ``decision_loss_weight``) and whose frame before is of the
-    same episode, and their labels (1 = start)."""
+    ``decision_labels``, the labels of ``decision_loss_weight``; with ``decision="brake"``: whose
+    label brakes a moving ego hard or not at all) and whose frame before is of the same episode, and
+    their labels (1 = start, or brake)."""
     import torch
 
     from kdp_lerobot.training.inmemory import decision_labels
 
-    label = decision_labels(torch.from_numpy(frames["a2"][:, None]).expand(-1, 2), torch.from_numpy(frames["state"])).numpy()
+    if decision == "brake":
+        label = brake_labels(frames["a2"], frames["state"])
+    else:
+        label = decision_labels(torch.from_numpy(frames["a2"][:, None]).expand(-1, 2), torch.from_numpy(frames["state"])).numpy()
     idx = np.flatnonzero(previous_in_episode((frames["scenario"] == spec.SCENARIOS.index(scenario)) & (label >= 0),
                                              frames["episode"]))
     return idx, label[idx].astype(np.float32)
@@ -199,8 +226,9 @@ class PolicyView:
         den = self.model.denoiser
         return self._per_chunk(lambda c: den.scene_encoding(den.encode_obs(c)), obs)
 
-    def start_share(self, frames, idx: np.ndarray, samples: int) -> np.ndarray:
-        """The share of ``samples`` plans per frame whose first a2 is above 0.05."""
+    def start_share(self, frames, idx: np.ndarray, samples: int, brake: bool = False) -> np.ndarray:
+        """The share of ``samples`` plans per frame whose first a2 is above 0.05 (``brake``: at or
+        below :data:`BRAKE_LABEL`)."""
         import torch
 
         starts = np.zeros(len(idx))
@@ -212,8 +240,40 @@ class PolicyView:
                 generators = [torch.Generator().manual_seed(int(i) * 100 + k) for i in chunk]
                 with torch.inference_mode():
                     first = self.actor.policy.predict_action_chunk(batch, generator=generators, n_actions=1)[:, 0]
-                starts[chunk_pos] += self.actor.post(first).numpy()[:, 1] > 0.05
+                a2 = self.actor.post(first).numpy()[:, 1]
+                starts[chunk_pos] += (a2 <= BRAKE_LABEL) if brake else (a2 > 0.05)
         return starts / samples
+
+
+def executed_brakes(roots: list[str], scenario: str) -> str | None:
+    """What the driver of recorded DAgger episodes did where its labeler would brake a moving ego
+    hard: a line from their ``executed_action`` column, or None if the datasets have none."""
+    import glob
+    from pathlib import Path
+
+    import pyarrow.parquet as pq
+
+    files = [f for r in roots for f in sorted(glob.glob(str(Path(r) / "data" / "*" / "*.parquet")))]
+    if not files or any("executed_action" not in pq.read_schema(f).names for f in files):
+        return None
+    columns = ["observation.state", "action", "executed_action", "scenario_index"]
+    tables = [pq.read_table(f, columns=columns, use_threads=False) for f in files]
+
+    def column(name):
+        return np.concatenate([np.asarray(t.column(name).to_pylist(), dtype=np.float32) for t in tables])
+
+    state, a2, done = column("observation.state"), column("action")[:, 1], column("executed_action")[:, 1]
+    here = column("scenario_index").ravel() == spec.SCENARIOS.index(scenario)
+    from kdp_lerobot.training.inmemory import DECISION_STANDING_SPEED
+
+    moving = here & (spec.ego_speed(state) >= DECISION_STANDING_SPEED)
+    hard = here & (brake_labels(a2, state) == 1)
+    if not hard.any():
+        return None
+    q10, q50, q90 = np.quantile(done[hard], [0.1, 0.5, 0.9])
+    return (f"the recorded driver executed a2 <= {BRAKE_LABEL:g} in {int((moving & (done <= BRAKE_LABEL)).sum())} of "
+            f"{int(moving.sum())} moving {scenario} frames; where its labeler brakes hard ({int(hard.sum())} frames) it "
+            f"executed a2 {q50:+.2f} (10-90 %: {q10:+.2f} to {q90:+.2f}), below 0 in {(done[hard] < 0).mean():.0%}\n")
 
 
 def read_roots(roots: list[str]) -> dict[str, np.ndarray]:
@@ -237,6 +297,8 @@ def main() -> None:
     p.add_argument("--test-root", required=True, nargs="+", help="datasets of other episodes, where every score is read")
     p.add_argument("--policy", required=True, help="a pretrained_model directory (its normalization and encoder)")
     p.add_argument("--scenario", type=spec.scenario_name, default="Roundabout")
+    p.add_argument("--decision", choices=("start", "brake"), default="start",
+                   help="start: a standing ego starts or holds; brake: a moving ego brakes hard or not")
     p.add_argument("--frames", type=int, default=1000, help="test frames per label (a random subset)")
     p.add_argument("--samples", type=int, default=8, help="plans per test frame for the policy's start share")
     p.add_argument("--num-inference-steps", type=int, default=5, help="DDIM steps of the policy's sampler")
@@ -249,22 +311,25 @@ def main() -> None:
 
     view = PolicyView(args.policy, args.num_inference_steps)
     train, test = read_roots([args.train_root]), read_roots(args.test_root)
-    tr_idx, tr_y = standing_frames(train, args.scenario)
-    te_idx, te_y = standing_frames(test, args.scenario)
+    brake = args.decision == "brake"
+    tr_idx, tr_y = standing_frames(train, args.scenario, args.decision)
+    te_idx, te_y = standing_frames(test, args.scenario, args.decision)
+    pos, neg = ("hard brakes", "no brakes") if brake else ("starts", "holds")
     if min(tr_y.sum(), (1 - tr_y).sum()) < 1 or not len(te_y):
-        raise SystemExit(f"go_wait_probe: too few standing {args.scenario} frames of each label "
-                         f"(train {int(tr_y.sum())} starts / {int((1 - tr_y).sum())} holds, "
+        raise SystemExit(f"go_wait_probe: too few {'moving' if brake else 'standing'} {args.scenario} frames of "
+                         f"each label (train {int(tr_y.sum())} {pos} / {int((1 - tr_y).sum())} {neg}, "
                          f"test {int(te_y.sum())} / {int((1 - te_y).sum())})")
     rng = np.random.default_rng(0)
     keep = np.concatenate([np.sort(rng.choice(np.flatnonzero(te_y == c), size=min(args.frames, int((te_y == c).sum())),
                                               replace=False)) for c in (1, 0)]).astype(np.int64)
     te_idx, te_y = te_idx[keep], te_y[keep]
-    onset = test["state"][te_idx, spec.STATE_NAMES.index("action_t-1.accel")] <= ONSET_ACCEL
+    last_accel = test["state"][te_idx, spec.STATE_NAMES.index("action_t-1.accel")]
+    onset = last_accel > BRAKE_LABEL if brake else last_accel <= ONSET_ACCEL
 
     obs_tr, obs_te = view.observations(train, tr_idx), view.observations(test, te_idx)
     n_state = obs_tr.shape[-1] - view.model.denoiser.n_lidar if view.model.denoiser.n_lidar else obs_tr.shape[-1]
     scores = {
-        "policy (share of plans that start)": view.start_share(test, te_idx, args.samples),
+        f"policy (share of plans that {'brake hard' if brake else 'start'})": view.start_share(test, te_idx, args.samples, brake),
         "probe: policy encoding": fit_logistic(view.encoding(obs_tr), tr_y, view.encoding(obs_te)),
         "logistic: observation": fit_logistic(obs_tr.reshape(len(obs_tr), -1), tr_y, obs_te.reshape(len(obs_te), -1)),
         "logistic: state only": fit_logistic(obs_tr[..., :n_state].reshape(len(obs_tr), -1), tr_y,
@@ -278,11 +343,17 @@ def main() -> None:
     if gate is not None:
         scores["the policy's start gate"] = gate
     episodes = test["episode"][te_idx]
-    print(f"{args.scenario}: standing frames (below {DECISION_STANDING_SPEED:g} m/s), label start a2 >= "
-          f"{DECISION_START:g}, hold a2 <= {DECISION_HOLD:g}\ntrain {args.train_root}: {len(tr_idx)} frames ({int(tr_y.sum())} starts) of "
+    frames_said = (f"moving frames (at or above {DECISION_STANDING_SPEED:g} m/s), label hard brake a2 <= {BRAKE_LABEL:g}, "
+                   f"no brake a2 >= {NO_BRAKE_LABEL:g}" if brake else
+                   f"standing frames (below {DECISION_STANDING_SPEED:g} m/s), label start a2 >= {DECISION_START:g}, "
+                   f"hold a2 <= {DECISION_HOLD:g}")
+    print(f"{args.scenario}: {frames_said}\ntrain {args.train_root}: {len(tr_idx)} frames ({int(tr_y.sum())} {pos}) of "
           f"{len(np.unique(train['episode'][tr_idx]))} episodes\ntest {' '.join(args.test_root)}: {len(te_idx)} frames "
-          f"({int(te_y.sum())} starts) of {len(np.unique(episodes))} episodes, {int(onset.sum())} onsets "
-          f"({int(te_y[onset].sum())} starts)\n")
+          f"({int(te_y.sum())} {pos}) of {len(np.unique(episodes))} episodes, {int(onset.sum())} onsets "
+          f"({int(te_y[onset].sum())} {pos})\n")
+    executed = executed_brakes(args.test_root, args.scenario) if brake else None
+    if executed:
+        print(executed)
     print("| scorer | AUC, test frames [95 %] | AUC, onsets [95 %] | balanced accuracy at 0.5 |")
     print("|---|---|---|---|")
     for name, s in scores.items():

@@ -410,3 +410,31 @@ def test_seed_summary_includes_route_results():
     table = mod.compare_paired([("new", [result("Route", {0, 1, 2})]), ("old", [result("Route", {3})])]).splitlines()
     assert [c.strip() for c in table[2].strip("|").split("|")] == [
         "Route", "+0.50", "+0.500", "1 of 1", "3 / 1", f"{mod.mcnemar_p(3, 1):.3f}"]
+
+
+def test_go_wait_probe_brake_labels_and_executed_brakes(tmp_path, monkeypatch):
+    """scripts/go_wait_probe.py --decision brake: a moving ego's hard brake is 1, no brake 0, a mild
+    brake or a standing ego -1; the executed-brake line reads a recorded driver's actions."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from kdp_lerobot import spec
+
+    monkeypatch.syspath_prepend(str(REPO_ROOT / "scripts"))  # go_wait_probe imports braking_probe
+    mod = _script_module("go_wait_probe")
+    state = np.zeros((5, spec.STATE_DIM), dtype=np.float32)
+    state[:, spec.STATE_NAMES.index("speed")] = np.array([5.0, 5.0, 5.0, 0.2, 0.5]) / spec.MAX_SPEED
+    a2 = np.array([-0.8, -0.2, 0.3, -1.0, 0.0], dtype=np.float32)
+    assert mod.brake_labels(a2, state).tolist() == [1.0, -1.0, 0.0, -1.0, 0.0]
+
+    (tmp_path / "data" / "chunk-000").mkdir(parents=True)
+    table = {"observation.state": state.tolist(), "action": np.stack([np.zeros(5), a2], 1).tolist(),
+             "scenario_index": [[spec.SCENARIOS.index("Roundabout")]] * 5}
+    pq.write_table(pa.table(table), tmp_path / "data" / "chunk-000" / "file-000.parquet")
+    assert mod.executed_brakes([str(tmp_path)], "Roundabout") is None  # no executed_action column
+    table["executed_action"] = [[0.0, x] for x in (-0.6, 0.1, 0.0, -1.0, -0.7)]
+    pq.write_table(pa.table(table), tmp_path / "data" / "chunk-000" / "file-000.parquet")
+    line = mod.executed_brakes([str(tmp_path)], "Roundabout")
+    assert line.startswith("the recorded driver executed a2 <= -0.5 in 2 of 4 moving Roundabout frames")
+    assert "(1 frames) it executed a2 -0.60" in line and "below 0 in 100%" in line
