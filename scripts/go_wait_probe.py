@@ -46,24 +46,19 @@ import numpy as np
 from braking_probe import history_batch, previous_in_episode, read_frames, require_two_frame_history
 
 from kdp_lerobot import spec
+from kdp_lerobot.training.inmemory import BRAKE_HARD, BRAKE_NONE
 
 ONSET_ACCEL = 0.05  # the last executed accelerator at or below this: the ego was not yet starting
 
 
-#: ``--decision brake``: a moving ego's label brakes hard at or below this, does not brake at or above 0.
-BRAKE_LABEL, NO_BRAKE_LABEL = -0.5, 0.0
-
-
 def brake_labels(a2: np.ndarray, state: np.ndarray) -> np.ndarray:
     """Per frame: 1 where a moving ego's label brakes hard, 0 where it does not brake, -1 otherwise
-    (standing, or a mild brake in between)."""
-    from kdp_lerobot.training.inmemory import DECISION_STANDING_SPEED
+    (kdp-gate's brake labels, ``training.inmemory.brake_labels``)."""
+    import torch
 
-    moving = spec.ego_speed(state) >= DECISION_STANDING_SPEED
-    out = np.full(len(a2), -1.0, dtype=np.float32)
-    out[moving & (a2 >= NO_BRAKE_LABEL)] = 0.0
-    out[moving & (a2 <= BRAKE_LABEL)] = 1.0
-    return out
+    from kdp_lerobot.training.inmemory import brake_labels as labels
+
+    return labels(torch.from_numpy(np.stack([np.zeros_like(a2), a2], 1)), torch.from_numpy(state)).numpy()
 
 
 def standing_frames(frames: dict[str, np.ndarray], scenario: str, decision: str = "start") -> tuple[np.ndarray, np.ndarray]:
@@ -228,7 +223,7 @@ class PolicyView:
 
     def start_share(self, frames, idx: np.ndarray, samples: int, brake: bool = False) -> np.ndarray:
         """The share of ``samples`` plans per frame whose first a2 is above 0.05 (``brake``: at or
-        below :data:`BRAKE_LABEL`)."""
+        below :data:`BRAKE_HARD`)."""
         import torch
 
         starts = np.zeros(len(idx))
@@ -241,7 +236,7 @@ class PolicyView:
                 with torch.inference_mode():
                     first = self.actor.policy.predict_action_chunk(batch, generator=generators, n_actions=1)[:, 0]
                 a2 = self.actor.post(first).numpy()[:, 1]
-                starts[chunk_pos] += (a2 <= BRAKE_LABEL) if brake else (a2 > 0.05)
+                starts[chunk_pos] += (a2 <= BRAKE_HARD) if brake else (a2 > 0.05)
         return starts / samples
 
 
@@ -271,7 +266,7 @@ def executed_brakes(roots: list[str], scenario: str) -> str | None:
     if not hard.any():
         return None
     q10, q50, q90 = np.quantile(done[hard], [0.1, 0.5, 0.9])
-    return (f"the recorded driver executed a2 <= {BRAKE_LABEL:g} in {int((moving & (done <= BRAKE_LABEL)).sum())} of "
+    return (f"the recorded driver executed a2 <= {BRAKE_HARD:g} in {int((moving & (done <= BRAKE_HARD)).sum())} of "
             f"{int(moving.sum())} moving {scenario} frames; where its labeler brakes hard ({int(hard.sum())} frames) it "
             f"executed a2 {q50:+.2f} (10-90 %: {q10:+.2f} to {q90:+.2f}), below 0 in {(done[hard] < 0).mean():.0%}\n")
 
@@ -324,7 +319,7 @@ def main() -> None:
                                               replace=False)) for c in (1, 0)]).astype(np.int64)
     te_idx, te_y = te_idx[keep], te_y[keep]
     last_accel = test["state"][te_idx, spec.STATE_NAMES.index("action_t-1.accel")]
-    onset = last_accel > BRAKE_LABEL if brake else last_accel <= ONSET_ACCEL
+    onset = last_accel > BRAKE_HARD if brake else last_accel <= ONSET_ACCEL
 
     obs_tr, obs_te = view.observations(train, tr_idx), view.observations(test, te_idx)
     n_state = obs_tr.shape[-1] - view.model.denoiser.n_lidar if view.model.denoiser.n_lidar else obs_tr.shape[-1]
@@ -343,8 +338,8 @@ def main() -> None:
     if gate is not None:
         scores["the policy's start gate"] = gate
     episodes = test["episode"][te_idx]
-    frames_said = (f"moving frames (at or above {DECISION_STANDING_SPEED:g} m/s), label hard brake a2 <= {BRAKE_LABEL:g}, "
-                   f"no brake a2 >= {NO_BRAKE_LABEL:g}" if brake else
+    frames_said = (f"moving frames (at or above {DECISION_STANDING_SPEED:g} m/s), label hard brake a2 <= {BRAKE_HARD:g}, "
+                   f"no brake a2 >= {BRAKE_NONE:g}" if brake else
                    f"standing frames (below {DECISION_STANDING_SPEED:g} m/s), label start a2 >= {DECISION_START:g}, "
                    f"hold a2 <= {DECISION_HOLD:g}")
     print(f"{args.scenario}: {frames_said}\ntrain {args.train_root}: {len(tr_idx)} frames ({int(tr_y.sum())} {pos}) of "

@@ -130,7 +130,8 @@ def _check_outputs(text: str, ws: Path, started: float) -> None:
         assert (out_dir / "checkpoints" / f"{steps:06d}").is_dir(), "no checkpoint at the last step"
     elif program == "kdp-gate":
         ckpt = ws / _flag(text, "--output-dir") / "pretrained_model"
-        assert json.loads((ckpt / "config.json").read_text())["start_gate"] is True and (ckpt / "kdp_gate.json").is_file()
+        switch, record = ("brake_gate", "kdp_brake_gate.json") if _flag(text, "--gate") == "brake" else ("start_gate", "kdp_gate.json")
+        assert json.loads((ckpt / "config.json").read_text())[switch] is True and (ckpt / record).is_file()
     elif program == "lerobot-eval":
         given = _flag(text, "--output_dir")
         found = [ws / given / "eval_info.json"] if given else [

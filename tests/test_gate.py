@@ -42,6 +42,9 @@ def normalized_obs(speeds: list[float]) -> dict:
     ({"start_gate_frames": 0}, "start_gate_frames must be >= 1"),
     ({"start_gate_start": 0.0}, "start_gate_start must be an accelerator"),
     ({"start_gate_veto": False}, "start_gate_veto=False needs start_gate_start"),
+    ({"brake_gate_threshold": 0.0}, "brake_gate_threshold must be a probability"),
+    ({"brake_gate_frames": 0}, "brake_gate_frames must be >= 1"),
+    ({"brake_gate_brake": 0.0}, "brake_gate_brake must be a brake"),
 ])
 def test_gate_config_validation(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -69,6 +72,39 @@ def test_gate_does_not_read_its_masked_state_indices():
 def test_no_gate_by_default_and_no_gate_weights():
     policy = KDPPolicy(KDPConfig(device="cpu", **driving_features(), **TINY))
     assert policy.model.gate is None and not any(".gate." in k for k in policy.state_dict())
+    assert policy.model.brake_gate is None and not any("brake_gate" in k for k in policy.state_dict())
+
+
+def test_brake_gate_caps_a_moving_ego_after_brakes_in_a_row(monkeypatch):
+    torch.manual_seed(0)
+    policy = KDPPolicy(KDPConfig(device="cpu", **driving_features(), **TINY, brake_gate=True,
+                                 brake_gate_frames=2, brake_gate_brake=-0.6)).eval()
+    policy.model.brake_gate.set_normalization(standing_speed=-0.9, accel_scale=1.0, accel_shift=0.1)
+    # env 0 moves, env 1 stands; the gate says "brake" for both at every decision but the third
+    p_brake = iter([0.9, 0.9, 0.2, 0.9, 0.9])
+    monkeypatch.setattr(policy.model.brake_gate, "logit",
+                        lambda obs: torch.logit(torch.full((len(obs),), next(p_brake))))
+    own = torch.tensor([[0.3, 0.8], [0.3, 0.8]])
+    monkeypatch.setattr(policy, "_policy_action", lambda batch, noise, generator: own.clone())
+    policy.reset()
+    executed = [policy.select_action(normalized_obs([0.5, -1.0])) for _ in range(5)]
+    assert [float(a[0, ACCEL]) for a in executed] == pytest.approx([0.8, -0.5, 0.8, 0.8, -0.5]), \
+        "capped at raw -0.6 (normalized -0.5) from the second 'brake' in a row (the run restarts after the 0.2)"
+    assert all(float(a[1, ACCEL]) == pytest.approx(0.8) for a in executed), "a standing ego is never braked"
+    assert all(float(a[0, 0]) == pytest.approx(0.3) for a in executed), "the steering stays the policy's"
+    monkeypatch.setattr(policy.model.brake_gate, "logit", lambda obs: torch.full((len(obs),), 5.0))
+    monkeypatch.setattr(policy, "_policy_action", lambda batch, noise, generator: torch.tensor([[0.0, -0.9]]))
+    policy.reset()
+    policy.select_action(normalized_obs([0.5]))
+    assert float(policy.select_action(normalized_obs([0.5]))[0, ACCEL]) == pytest.approx(-0.9), \
+        "a harder brake of the policy's own stays"
+
+
+def test_untrained_brake_gate_refuses_to_drive():
+    torch.manual_seed(0)
+    policy = KDPPolicy(KDPConfig(device="cpu", **driving_features(), **TINY, brake_gate=True)).eval()
+    with pytest.raises(ValueError, match="brake gate was never trained"):
+        policy.select_action(normalized_obs([0.5]))
 
 
 def test_gate_caps_a_standing_ego_until_starts_in_a_row(monkeypatch):
@@ -200,3 +236,55 @@ def test_kdp_gate_refuses_bad_input_and_keeps_what_exists(tiny_checkpoint, tmp_p
               "--output-dir", str(tmp_path / "c"), "--steps", "1"])
     assert "already has a start gate" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in "abcd")
+
+
+def test_kdp_gate_trains_a_brake_gate_beside_the_start_gate(tiny_checkpoint, tmp_path):
+    from safetensors.torch import load_file
+
+    from kdp_lerobot.evaluation.benchmark import PolicyActor
+    from kdp_lerobot.training.gate import main
+    from kdp_lerobot.training.inmemory import brake_labels, load_columns
+
+    started, braked = tmp_path / "start", tmp_path / "brake"
+    assert main(["--policy", str(tiny_checkpoint), "--dataset-root", str(SAMPLE), "--output-dir", str(started),
+                 "--steps", "2", "--batch-size", "8"]) == 0
+    assert main(["--gate", "brake", "--policy", str(started / "pretrained_model"), "--dataset-root", str(SAMPLE),
+                 "--output-dir", str(braked), "--steps", "30", "--batch-size", "32",
+                 "--policy-option", "brake_gate_frames=3"]) == 0
+    ckpt = braked / "pretrained_model"
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["start_gate"] is True and config["brake_gate"] is True and config["brake_gate_frames"] == 3
+    before = load_file(str(started / "pretrained_model" / "model.safetensors"))
+    after = load_file(str(ckpt / "model.safetensors"))
+    assert set(after) - set(before) and all(k.startswith("model.brake_gate.") for k in set(after) - set(before))
+    assert all(torch.equal(before[k], after[k]) for k in before), "the policy and its start gate are kept"
+    record = json.loads((ckpt / "kdp_brake_gate.json").read_text())
+    _, cols = load_columns("local/kdp_driving_sample", SAMPLE)
+    label = brake_labels(cols["action"], cols["observation.state"])
+    assert record["gate"] == "brake"
+    assert record["frames"] == {"brake": int((label == 1).sum()), "no_brake": int((label == 0).sum())}
+    assert record["log"][-1]["loss"] < np.log(2), "the loss falls below chance on its own frames"
+    assert (ckpt / "kdp_gate.json").is_file(), "the start gate's record is kept beside it"
+    actor = PolicyActor(str(ckpt))
+    assert actor.policy.model.brake_gate.trained and actor.policy.model.gate.trained
+    moving = {"agent_pos": np.zeros(spec.STATE_DIM, np.float32), "environment_state": np.ones(spec.LIDAR_RAYS, np.float32)}
+    moving["agent_pos"][SPEED] = 5.0 / spec.MAX_SPEED
+    actor.reset([0])
+    assert np.all(np.isfinite(actor.act([None], [moving])))
+
+
+def test_kdp_gate_brake_refuses_bad_input(tiny_checkpoint, tmp_path, capsys):
+    from kdp_lerobot.training.gate import main
+
+    def error(*args) -> str:
+        with pytest.raises(SystemExit) as exit_:
+            main(["--gate", "brake", "--policy", str(tiny_checkpoint), "--dataset-root", str(SAMPLE), "--steps", "1",
+                  *args])
+        assert exit_.value.code == 2
+        return capsys.readouterr().err
+
+    assert "start_gate_frames is no brake-gate field" in error("--output-dir", str(tmp_path / "a"),
+                                                               "--policy-option", "start_gate_frames=2")
+    assert "brake_gate_brake must be a brake in [-1, 0)" in error("--output-dir", str(tmp_path / "b"),
+                                                                  "--policy-option", "brake_gate_brake=0.2")
+    assert not any((tmp_path / n).exists() for n in "ab")

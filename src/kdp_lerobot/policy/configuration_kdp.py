@@ -320,6 +320,20 @@ class KDPConfig(PreTrainedConfig):
     #: the ego's last three accelerator commands: on expert frames a braking history predicts a hold
     #: almost perfectly, so a gate that reads it says "hold" to a policy that froze itself.
     start_gate_masked_state_indices: list[int] = field(default_factory=list)
+    #: A brake gate (:mod:`.gate`), the start gate's counterpart for a moving ego: a classifier of
+    #: "would the teacher brake hard here?" with its own observation encoder, trained by
+    #: ``kdp-gate --gate brake`` on the moving frames of a dataset. Where the ego moves and
+    #: p(brake) >= ``brake_gate_threshold`` has held for ``brake_gate_frames`` decisions in a row, the
+    #: executed accelerator is capped at ``brake_gate_brake``. The shipped policy never brakes hard on
+    #: the move where its teacher would, while its encoding separates those frames (docs/results.md,
+    #: "Would the teacher brake?"). Default off: no gate, and older checkpoints load unchanged.
+    brake_gate: bool = False
+    #: The brake gate's p(brake) at or above which a decision counts as "brake".
+    brake_gate_threshold: float = 0.5
+    #: Consecutive "brake" decisions of a moving ego before the cap applies.
+    brake_gate_frames: int = 2
+    #: The accelerator (raw, in [-1, 0)) the brake gate caps a moving ego's at.
+    brake_gate_brake: float = -0.5
 
     # ----------------------------------------------------------------------------------------------
     # Training presets (used by lerobot-train unless --use_policy_training_preset=false). The batch
@@ -493,6 +507,12 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(f"start_gate_start must be an accelerator in (0, 1] or None. Got {self.start_gate_start}.")
         if not self.start_gate_veto and self.start_gate_start is None:
             raise ValueError("start_gate_veto=False needs start_gate_start (a gate that neither caps nor starts does nothing)")
+        if not 0.0 < self.brake_gate_threshold < 1.0:
+            raise ValueError(f"brake_gate_threshold must be a probability in (0, 1). Got {self.brake_gate_threshold}.")
+        if self.brake_gate_frames < 1:
+            raise ValueError(f"brake_gate_frames must be >= 1. Got {self.brake_gate_frames}.")
+        if not -1.0 <= self.brake_gate_brake < 0.0:
+            raise ValueError(f"brake_gate_brake must be a brake in [-1, 0). Got {self.brake_gate_brake}.")
         if self.clip_sample and self.clip_sample_range <= 0:
             raise ValueError(f"clip_sample_range must be > 0. Got {self.clip_sample_range}.")
         if self.drop_n_last_frames < 0:

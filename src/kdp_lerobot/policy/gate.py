@@ -15,7 +15,12 @@ them at about 0.86. The gate is that classifier, kept inside the policy:
   ``start_gate_start``, at least that accelerator); with ``start_gate_veto=False`` nothing is
   capped, and the gate only starts a standing ego it has said "start" for.
 
-``kdp-gate`` (:mod:`kdp_lerobot.training.gate`) trains it on an existing checkpoint's data and sets
+The brake gate (``brake_gate``, :class:`BrakeGate`) is the same classifier asked the other question of
+a moving ego: would the teacher brake hard here? Where p(brake) >= ``brake_gate_threshold`` has
+held for ``brake_gate_frames`` decisions in a row, the executed accelerator is capped at
+``brake_gate_brake``; a standing ego is left to the policy and the start gate.
+
+``kdp-gate`` (:mod:`kdp_lerobot.training.gate`) trains either on an existing checkpoint's data and sets
 the standing speed and the accelerator's (affine) normalization from the checkpoint's processors, so
 the capped and the forced accelerator follow the config's raw values; a gate that was never
 trained refuses to drive.
@@ -41,12 +46,13 @@ def encoder_config(config: KDPConfig) -> KDPConfig:
     decoder layers, experts or heads (a copy; not re-validated, since no layers is no valid policy)."""
     enc = copy.copy(config)
     enc.n_layer, enc.use_moe = 0, False
-    enc.decision_loss_weight, enc.decision_conditioning, enc.start_gate = 0.0, False, False
+    enc.decision_loss_weight, enc.decision_conditioning, enc.start_gate, enc.brake_gate = 0.0, False, False, False
     return enc
 
 
-def make_start_gate(config: KDPConfig) -> StartGate:
-    """The start gate of a driving-env policy config (its state and action layouts are the env's), whose
+def make_start_gate(config: KDPConfig, kind: str = "start") -> StartGate:
+    """The start gate (``kind="start"``) or the brake gate (``"brake"``: it reads every feature the
+    policy reads) of a driving-env policy config (its state and action layouts are the env's), whose
     features ``KDPConfig.validate_features`` has checked (the masked state indices among them)."""
     from kdp_lerobot import spec
 
@@ -56,6 +62,9 @@ def make_start_gate(config: KDPConfig) -> StartGate:
                          f"({spec.STATE_DIM} values); this policy's is {None if state is None else state.shape[0]}")
     keys = list(config.observation_features)
     state_offset = sum(config.observation_features[k].shape[0] for k in keys[:keys.index("observation.state")])
+    if kind == "brake":
+        return BrakeGate(config, config.observation_dim, config.action_feature.shape[0],
+                         spec.STATE_NAMES.index("speed"), spec.ACTION_NAMES.index("accel"))
     masked = [state_offset + i for i in config.start_gate_masked_state_indices]
     return StartGate(config, config.observation_dim, config.action_feature.shape[0], spec.STATE_NAMES.index("speed"),
                      spec.ACTION_NAMES.index("accel"), masked)
@@ -132,4 +141,28 @@ class StartGate(nn.Module):
             start, a = standing & ~hold, action[:, self.accel_index]
             floor = self.normalized_accel(cfg.start_gate_start).to(a.dtype)
             action[:, self.accel_index] = torch.where(start, torch.maximum(a, floor), a)
+        return action, run
+
+
+class BrakeGate(StartGate):
+    """p(hard brake) of a moving ego from its normalized observation history, and the braking rule."""
+
+    def apply(self, history: Callable[[], Tensor], state: Tensor, action: Tensor,
+              run: Tensor | None) -> tuple[Tensor, Tensor]:
+        """As :meth:`StartGate.apply`, for a moving ego: ``run`` counts its consecutive decisions
+        with p(brake) >= threshold; from ``brake_gate_frames`` on, the accelerator is at most
+        ``brake_gate_brake``."""
+        if not self.trained:
+            raise ValueError("this policy's brake gate was never trained (brake_gate=True without kdp-gate): "
+                             "train it with `kdp-gate --gate brake --policy ... --dataset-root ... --output-dir ...`")
+        cfg = self.config
+        moving = ~self.standing(state)
+        with torch.inference_mode():
+            p_brake = torch.sigmoid(self.logit(history())) if bool(moving.any()) else torch.zeros(len(state))
+        run = torch.zeros(len(state), dtype=torch.long) if run is None else run
+        run = torch.where(moving & (p_brake >= cfg.brake_gate_threshold), run + 1, torch.zeros_like(run))
+        action = action.clone()
+        a = action[:, self.accel_index]
+        cap = self.normalized_accel(cfg.brake_gate_brake).to(a.dtype)
+        action[:, self.accel_index] = torch.where(run >= cfg.brake_gate_frames, torch.minimum(a, cap), a)
         return action, run

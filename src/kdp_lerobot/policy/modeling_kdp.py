@@ -68,6 +68,8 @@ class KDPModel(nn.Module):
         self.denoiser = KDPDenoiser(config, config.observation_dim, self.action_dim)
         # start_gate: the go-or-wait classifier of a standing ego (trained afterwards by kdp-gate)
         self.gate = make_start_gate(config) if config.start_gate else None
+        # brake_gate: would the teacher brake a moving ego hard? (trained afterwards by kdp-gate --gate brake)
+        self.brake_gate = make_start_gate(config, "brake") if config.brake_gate else None
         self.noise_scheduler = make_noise_scheduler(config)
         self.num_inference_steps = config.num_inference_steps or config.num_train_timesteps
         # Not a submodule: the inference backends over the denoiser's own parameters.
@@ -277,6 +279,7 @@ class KDPPolicy(PreTrainedPolicy):
         self._episode_noise = EpisodeNoise()
         self._ensembler = None
         self._gate_run: Tensor | None = None  # start_gate: consecutive "start" decisions per env
+        self._brake_run: Tensor | None = None  # brake_gate: consecutive "brake" decisions per env
         if config.temporal_ensemble_coeff is not None:
             from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 
@@ -320,7 +323,7 @@ class KDPPolicy(PreTrainedPolicy):
         self._queues = {key: deque(maxlen=self.config.observation_window) for key in self.model.obs_keys}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
         self._episode_noise.clear()  # sampler_noise="episode": the next episode draws its own
-        self._gate_run = None
+        self._gate_run = self._brake_run = None
         if self._ensembler is not None:
             self._ensembler.reset()
 
@@ -365,19 +368,28 @@ class KDPPolicy(PreTrainedPolicy):
         ``generator`` (or torch's global generator) gave the first one. With
         ``temporal_ensemble_coeff`` every call samples a whole plan and returns the ensembled action
         (with ``temporal_ensemble_brake_dim``, that dimension the lower of the ensemble's and the newest
-        plan's). With ``start_gate``, the start gate then sets the accelerator of a standing ego
-        (:mod:`.gate`).
+        plan's). With ``start_gate``, the start gate then sets the accelerator of a standing ego,
+        with ``brake_gate`` the brake gate that of a moving one (:mod:`.gate`).
         """
         task = self._task_keys(batch)
         batch = {k: batch[k] for k in self.model.obs_keys}
         self._queues = populate_queues(self._queues, batch)
         action = self._policy_action({**batch, **task}, noise, generator)
-        gate = self.model.gate
-        if gate is None:
+        gate, brake_gate = self.model.gate, self.model.brake_gate
+        if gate is None and brake_gate is None:
             return action
         state_now = self._queues[OBS_STATE][-1]  # the current frame ends the history
-        action, self._gate_run = gate.apply(lambda: self.model.build_obs(self._history()), state_now, action,
-                                            self._gate_run)
+        built: list[Tensor] = []
+
+        def history() -> Tensor:  # built once per decision, only if a gate reads it
+            if not built:
+                built.append(self.model.build_obs(self._history()))
+            return built[0]
+
+        if gate is not None:
+            action, self._gate_run = gate.apply(history, state_now, action, self._gate_run)
+        if brake_gate is not None:
+            action, self._brake_run = brake_gate.apply(history, state_now, action, self._brake_run)
         return action
 
     def _policy_action(self, batch: dict[str, Tensor], noise: Tensor | None, generator: Generators) -> Tensor:

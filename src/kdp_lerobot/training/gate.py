@@ -1,4 +1,4 @@
-"""``kdp-gate``: give a KDP checkpoint a start gate, trained on the standing frames of its data.
+"""``kdp-gate``: give a KDP checkpoint a start gate (or a brake gate), trained on the frames of its data.
 
     kdp-gate --policy outputs/train/run/checkpoints/last/pretrained_model --dataset-root outputs/data --output-dir outputs/train/run_gate
 
@@ -14,6 +14,12 @@ own processors; the capped (no throttle) and the forced accelerator (``start_gat
 converted from the config at each decision. ``--policy-option key=value`` sets the gate's config fields
 (``start_gate_threshold``, ``start_gate_frames``, ``start_gate_start``, ``start_gate_veto``,
 ``start_gate_masked_state_indices``).
+
+``--gate brake`` trains the brake gate instead (``brake_gate``): on the frames where the recorded
+ego moves (at 0.5 m/s or faster) and its label brakes hard (a2 <= -0.5) or not at all (a2 >= 0),
+``brake_labels``, in equal shares; ``--policy-option`` then sets ``brake_gate_threshold``,
+``brake_gate_frames`` and ``brake_gate_brake``. A checkpoint with a start gate keeps it, so the two
+gates can be trained one after the other.
 """
 
 from __future__ import annotations
@@ -28,9 +34,12 @@ import numpy as np
 
 from kdp_lerobot import spec
 
-#: The config fields of the gate that --policy-option may set.
-GATE_FIELDS = ("start_gate_threshold", "start_gate_frames", "start_gate_start", "start_gate_veto",
-               "start_gate_masked_state_indices")
+#: The config fields of each gate that --policy-option may set.
+GATE_FIELDS = {"start": ("start_gate_threshold", "start_gate_frames", "start_gate_start", "start_gate_veto",
+                         "start_gate_masked_state_indices"),
+               "brake": ("brake_gate_threshold", "brake_gate_frames", "brake_gate_brake")}
+#: Per gate: its config switch, its module in KDPModel, and the names of its two labels (1, 0).
+GATES = {"start": ("start_gate", "gate", ("start", "hold")), "brake": ("brake_gate", "brake_gate", ("brake", "no_brake"))}
 
 
 def normalization(actor, standing_speed: float) -> tuple[float, float, float]:
@@ -54,52 +63,59 @@ def normalization(actor, standing_speed: float) -> tuple[float, float, float]:
 
 
 def train_gate(policy_path: str, dataset_root: str, output_dir: str, steps: int = 2000, batch_size: int = 256,
-               lr: float = 1e-3, seed: int = 0, options: dict | None = None, log_every: int = 100) -> Path:
-    """Train the start gate of ``policy_path`` on ``dataset_root``; write ``output_dir/pretrained_model``."""
+               lr: float = 1e-3, seed: int = 0, options: dict | None = None, log_every: int = 100,
+               kind: str = "start") -> Path:
+    """Train the start gate (``kind="start"``) or the brake gate (``"brake"``) of ``policy_path`` on
+    ``dataset_root``; write ``output_dir/pretrained_model``."""
     import torch
     from tqdm import tqdm
 
     from kdp_lerobot.evaluation.benchmark import load_policy_actor
     from kdp_lerobot.policy.gate import HOLD_ACCEL, make_start_gate
 
-    from .inmemory import DECISION_STANDING_SPEED, WindowSampler, decision_labels, load_columns
+    from .inmemory import DECISION_STANDING_SPEED, WindowSampler, brake_labels, decision_labels, load_columns
 
     out = Path(output_dir)
     if out.exists():
         raise FileExistsError(f"output dir {out} already exists; choose a new one")
+    if kind not in GATES:
+        raise ValueError(f"--gate must be one of {', '.join(GATES)}, got {kind!r}")
+    switch, slot, names = GATES[kind]
     options = dict(options or {})
-    unknown = sorted(set(options) - set(GATE_FIELDS))
+    unknown = sorted(set(options) - set(GATE_FIELDS[kind]))
     if unknown:
-        raise ValueError(f"--policy-option: {', '.join(unknown)} is no start-gate field (one of {', '.join(GATE_FIELDS)})")
+        raise ValueError(f"--policy-option: {', '.join(unknown)} is no {kind}-gate field "
+                         f"(one of {', '.join(GATE_FIELDS[kind])})")
     actor = load_policy_actor(policy_path, require_type="kdp")
     cfg, policy = actor.config, actor.policy
-    if cfg.start_gate:
-        raise ValueError(f"{policy_path} already has a start gate; train from the checkpoint without one")
+    if getattr(cfg, switch):
+        raise ValueError(f"{policy_path} already has a {kind} gate; train from the checkpoint without one")
     for key, value in options.items():
         setattr(cfg, key, value)
-    cfg.start_gate = True
+    setattr(cfg, switch, True)
     cfg.__post_init__()  # the gate's fields, validated
     cfg.validate_features()  # and those that depend on the features (state indices)
     _, columns = load_columns(f"local/{Path(dataset_root).name}", dataset_root)
-    label = decision_labels(columns["action"], columns["observation.state"])
+    label = (brake_labels if kind == "brake" else decision_labels)(columns["action"], columns["observation.state"])
     columns[spec.DECISION_KEY] = label  # what each drawn sample carries
-    counts = {"start": int((label == 1).sum()), "hold": int((label == 0).sum())}
+    counts = {names[0]: int((label == 1).sum()), names[1]: int((label == 0).sum())}
     if min(counts.values()) == 0:
-        raise ValueError(f"{dataset_root} has no standing frames of each label (start {counts['start']}, "
-                         f"hold {counts['hold']}): the gate needs both")
+        frames = "moving" if kind == "brake" else "standing"
+        raise ValueError(f"{dataset_root} has no {frames} frames of each label ({names[0]} {counts[names[0]]}, "
+                         f"{names[1]} {counts[names[1]]}): the gate needs both")
     sampler = WindowSampler(columns, columns["episode_index"].numpy(), cfg.observation_delta_indices,
                             cfg.action_delta_indices)
     sampler.candidates = sampler.candidates[label[sampler.candidates] >= 0]
-    sampler.stratify_by(label.long())  # start and hold in equal shares
+    sampler.stratify_by(label.long())  # both labels in equal shares
     torch.manual_seed(seed)
-    gate = make_start_gate(cfg)
+    gate = make_start_gate(cfg, kind)
     speed, scale, shift = normalization(actor, DECISION_STANDING_SPEED)
     gate.set_normalization(speed, scale, shift)
     opt = torch.optim.AdamW(gate.parameters(), lr=lr, weight_decay=1e-3)
     gen = torch.Generator().manual_seed(seed)
     log, t0 = [], time.perf_counter()
     gate.train()
-    bar = tqdm(range(1, steps + 1), desc="start gate", unit="step", mininterval=2)
+    bar = tqdm(range(1, steps + 1), desc=f"{kind} gate", unit="step", mininterval=2)
     for step in bar:
         drawn = sampler.batch(batch_size, gen)
         target = (drawn[spec.DECISION_KEY] == 1).float()
@@ -113,7 +129,7 @@ def train_gate(policy_path: str, dataset_root: str, output_dir: str, steps: int 
             log.append({"step": step, "loss": loss.item(), "time_s": round(time.perf_counter() - t0, 2)})
             bar.set_postfix(loss=f"{loss.item():.3f}")
     gate.eval()
-    policy.model.gate = gate
+    setattr(policy.model, slot, gate)
     tmp = out.parent / f".tmp-{out.name}"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -126,11 +142,15 @@ def train_gate(policy_path: str, dataset_root: str, output_dir: str, steps: int 
     trained = Path(policy_path) / "kdp_train.json"  # the policy's own training record, kept beside the gate's
     if trained.is_file():
         shutil.copy(trained, ckpt / trained.name)
-    record = {"policy": str(policy_path), "dataset_root": str(dataset_root), "steps": steps, "batch_size": batch_size,
+    record = {"gate": kind, "policy": str(policy_path), "dataset_root": str(dataset_root), "steps": steps,
+              "batch_size": batch_size,
               "lr": lr, "seed": seed, "options": options, "frames": counts,
               "standing_speed_mps": DECISION_STANDING_SPEED, "hold_accel": HOLD_ACCEL,
               "normalized": {"standing_speed": speed, "accel_scale": scale, "accel_shift": shift}, "log": log}
-    (ckpt / "kdp_gate.json").write_text(json.dumps(record, indent=1))
+    earlier = Path(policy_path) / "kdp_gate.json"  # a start gate's record, when a brake gate joins it
+    (ckpt / ("kdp_brake_gate.json" if kind == "brake" else "kdp_gate.json")).write_text(json.dumps(record, indent=1))
+    if kind == "brake" and earlier.is_file():
+        shutil.copy(earlier, ckpt / earlier.name)
     tmp.rename(out)
     return out / "pretrained_model"
 
@@ -142,15 +162,18 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="kdp-gate", description=__doc__.splitlines()[0],
                                 formatter_class=spec.HelpFormatter)
-    p.add_argument("--policy", required=True, help="a kdp pretrained_model folder without a start gate")
+    p.add_argument("--policy", required=True, help="a kdp pretrained_model folder without the gate to train")
+    p.add_argument("--gate", choices=tuple(GATES), default="start",
+                   help="start: may a standing ego start; brake: would the teacher brake a moving ego hard")
     p.add_argument("--dataset-root", required=True, help="the LeRobot dataset to train the gate on (the policy's own)")
     p.add_argument("--output-dir", required=True, help="where the gated pretrained_model is written (must not exist)")
     p.add_argument("--steps", type=int, default=2000, help="training minibatches")
-    p.add_argument("--batch-size", type=int, default=256, help="frames per minibatch (half starts, half holds)")
+    p.add_argument("--batch-size", type=int, default=256, help="frames per minibatch (half of each label)")
     p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate")
     p.add_argument("--seed", type=int, default=0, help="the gate's initialization and minibatches")
     p.add_argument("--policy-option", nargs="*", default=[], metavar="KEY=VALUE",
-                   help=f"the gate's config fields ({', '.join(GATE_FIELDS)})")
+                   help=f"the gate's config fields (start: {', '.join(GATE_FIELDS['start'])}; "
+                        f"brake: {', '.join(GATE_FIELDS['brake'])})")
     p.add_argument("--threads", type=spec.threads_arg, default=1)
     args = p.parse_args(argv)
     if args.steps < 1 or args.batch_size < 2 or not args.lr > 0:
@@ -158,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     try:
         path = train_gate(args.policy, args.dataset_root, args.output_dir, args.steps, args.batch_size, args.lr,
-                          args.seed, parse_overrides(args.policy_option))
+                          args.seed, parse_overrides(args.policy_option), kind=args.gate)
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         p.error(str(exc))
     print(f"kdp-gate: wrote {path}")

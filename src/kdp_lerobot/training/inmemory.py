@@ -335,6 +335,23 @@ def decision_labels(action: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
     return out
 
 
+#: The brake labels of a moving ego (``kdp-gate --gate brake``): at DECISION_STANDING_SPEED m/s or
+#: faster, an accelerator label a2 <= BRAKE_HARD brakes hard and a2 >= BRAKE_NONE does not brake
+#: (milder brakes between are neither).
+BRAKE_HARD, BRAKE_NONE = -0.5, 0.0
+
+
+def brake_labels(action: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    """Per frame: 1 where the recorded label brakes a moving ego hard, 0 where it does not brake, -1
+    elsewhere (a standing ego, or a milder brake)."""
+    a2 = action[:, spec.ACTION_NAMES.index("accel")]
+    moving = spec.ego_speed(state) >= DECISION_STANDING_SPEED
+    out = torch.full(a2.shape, -1.0)
+    out[moving & (a2 >= BRAKE_NONE)] = 0.0
+    out[moving & (a2 <= BRAKE_HARD)] = 1.0
+    return out
+
+
 def history_columns() -> list[int]:
     """The indices of the past actions (``action_t-k.*``) in ``observation.state``."""
     return [i for i, name in enumerate(spec.STATE_NAMES) if name.startswith("action_t-")]
