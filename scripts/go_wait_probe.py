@@ -28,7 +28,8 @@ The scorers, each giving a start frame a higher score than a hold frame when it 
   this decision alone (``--steps`` minibatches), with a linear head on its scene encoding;
 - ``the policy's go-or-wait head`` (a policy trained with ``decision_loss_weight``): its probability
   of a start;
-- ``the policy's start gate`` (a checkpoint written by ``kdp-gate``): its probability of a start.
+- ``the policy's start gate`` (a checkpoint written by ``kdp-gate``): its probability of a start;
+  ``the policy's brake gate`` (``kdp-gate --gate brake``): its probability of a hard brake.
 
 The table gives each scorer's AUC (the chance that a random start frame scores above a random hold
 frame; 0.5 is no information) with a 95 % interval from resampling test episodes, over all test
@@ -208,11 +209,12 @@ class PolicyView:
             return None
         return self._per_chunk(lambda c: torch.sigmoid(den.decision_logit(den.encode_obs(c))), obs)
 
-    def gate(self, obs: np.ndarray) -> np.ndarray | None:
-        """The policy's start gate (``kdp-gate``), as a probability of a start; None without one."""
+    def gate(self, obs: np.ndarray, brake: bool = False) -> np.ndarray | None:
+        """The policy's start gate (``kdp-gate``), as a probability of a start (``brake``: its brake
+        gate, of a hard brake); None without one."""
         import torch
 
-        gate = self.model.gate
+        gate = self.model.brake_gate if brake else self.model.gate
         if gate is None:
             return None
         return self._per_chunk(lambda c: torch.sigmoid(gate.logit(c)), obs)
@@ -334,9 +336,9 @@ def main() -> None:
     head = view.head(obs_te)
     if head is not None:
         scores["the policy's go-or-wait head"] = head
-    gate = view.gate(obs_te)
-    if gate is not None:
-        scores["the policy's start gate"] = gate
+    for name, gate in (("start gate", view.gate(obs_te)), ("brake gate", view.gate(obs_te, brake=True))):
+        if gate is not None:
+            scores[f"the policy's {name}"] = gate
     episodes = test["episode"][te_idx]
     frames_said = (f"moving frames (at or above {DECISION_STANDING_SPEED:g} m/s), label hard brake a2 <= {BRAKE_HARD:g}, "
                    f"no brake a2 >= {BRAKE_NONE:g}" if brake else
