@@ -51,9 +51,13 @@ def test_gate_config_validation(kwargs, message):
         KDPConfig(device="cpu", **driving_features(), start_gate=True, **kwargs)
 
 
-def test_gate_does_not_read_its_masked_state_indices():
-    policy = gated_policy(start_gate_masked_state_indices=[8, 10, 12])  # the accelerator history
-    gate = policy.model.gate
+@pytest.mark.parametrize("kind", ["start", "brake"])
+def test_gate_does_not_read_its_masked_state_indices(kind):
+    field = f"{kind}_gate_masked_state_indices"
+    # the accelerator history, hidden from the one gate and read by the other
+    policy = gated_policy(brake_gate=True, **{field: [8, 10, 12]})
+    gate, other = ((policy.model.gate, policy.model.brake_gate) if kind == "start" else
+                   (policy.model.brake_gate, policy.model.gate))
     obs = policy.model.build_obs({k: v.unsqueeze(1).expand(-1, policy.config.n_obs_steps, -1)
                                   for k, v in normalized_obs([-1.0, -1.0]).items()})
     history, speed = obs.clone(), obs.clone()
@@ -61,12 +65,13 @@ def test_gate_does_not_read_its_masked_state_indices():
     speed[1, :, SPEED] = 0.5
     with torch.no_grad():
         base, other_history, other_speed = gate.logit(obs), gate.logit(history), gate.logit(speed)
+        assert other.logit(obs)[1] != other.logit(history)[1], "the other gate reads the history"
     assert torch.equal(base, other_history), "the masked accelerator history changes nothing"
     assert base[1] != other_speed[1], "an unmasked state feature does"
-    with pytest.raises(ValueError, match="start_gate_masked_state_indices .* outside"):
-        gated_policy(start_gate_masked_state_indices=[spec.STATE_DIM])
-    with pytest.raises(ValueError, match="start_gate_masked_state_indices must be distinct"):
-        KDPConfig(device="cpu", **driving_features(), start_gate=True, start_gate_masked_state_indices=[8, 8])
+    with pytest.raises(ValueError, match=f"{field} .* outside"):
+        gated_policy(brake_gate=True, **{field: [spec.STATE_DIM]})
+    with pytest.raises(ValueError, match=f"{field} must be distinct"):
+        KDPConfig(device="cpu", **driving_features(), start_gate=True, **{field: [8, 8]})
 
 
 def test_no_gate_by_default_and_no_gate_weights():
@@ -250,10 +255,11 @@ def test_kdp_gate_trains_a_brake_gate_beside_the_start_gate(tiny_checkpoint, tmp
                  "--steps", "2", "--batch-size", "8"]) == 0
     assert main(["--gate", "brake", "--policy", str(started / "pretrained_model"), "--dataset-root", str(SAMPLE),
                  "--output-dir", str(braked), "--steps", "30", "--batch-size", "32",
-                 "--policy-option", "brake_gate_frames=3"]) == 0
+                 "--policy-option", "brake_gate_frames=3", "brake_gate_masked_state_indices=[8,10,12]"]) == 0
     ckpt = braked / "pretrained_model"
     config = json.loads((ckpt / "config.json").read_text())
     assert config["start_gate"] is True and config["brake_gate"] is True and config["brake_gate_frames"] == 3
+    assert config["brake_gate_masked_state_indices"] == [8, 10, 12] and config["start_gate_masked_state_indices"] == []
     before = load_file(str(started / "pretrained_model" / "model.safetensors"))
     after = load_file(str(ckpt / "model.safetensors"))
     assert set(after) - set(before) and all(k.startswith("model.brake_gate.") for k in set(after) - set(before))

@@ -334,6 +334,11 @@ class KDPConfig(PreTrainedConfig):
     brake_gate_frames: int = 2
     #: The accelerator (raw, in [-1, 0)) the brake gate caps a moving ego's at.
     brake_gate_brake: float = -0.5
+    #: Indices of ``observation.state`` the brake gate does not read, beyond ``masked_state_indices``
+    #: (as ``start_gate_masked_state_indices``). ``[8, 10, 12]`` hides the ego's last three
+    #: accelerator commands: in the teacher's data a hard brake follows hard brakes, so a gate that
+    #: reads them keeps braking once its own cap has braked.
+    brake_gate_masked_state_indices: list[int] = field(default_factory=list)
 
     # ----------------------------------------------------------------------------------------------
     # Training presets (used by lerobot-train unless --use_policy_training_preset=false). The batch
@@ -364,7 +369,7 @@ class KDPConfig(PreTrainedConfig):
             raise ValueError(f"n_obs_steps must be >= 1. Got {self.n_obs_steps}.")
         if isinstance(self.obs_stride, bool) or not isinstance(self.obs_stride, int) or self.obs_stride < 1:
             raise ValueError(f"obs_stride must be an integer >= 1. Got {self.obs_stride!r}.")
-        for name in ("masked_state_indices", "start_gate_masked_state_indices"):
+        for name in ("masked_state_indices", "start_gate_masked_state_indices", "brake_gate_masked_state_indices"):
             masked = list(getattr(self, name))
             if any(not isinstance(i, int) or isinstance(i, bool) or i < 0 for i in masked) or len(set(masked)) != len(masked):
                 raise ValueError(f"{name} must be distinct integers >= 0. Got {getattr(self, name)!r}.")
@@ -586,7 +591,7 @@ class KDPConfig(PreTrainedConfig):
         if brake_dim is not None and self.action_feature is not None and brake_dim >= self.action_feature.shape[0]:
             raise ValueError(f"temporal_ensemble_brake_dim={brake_dim} is outside the action "
                              f"({self.action_feature.shape[0]} values).")
-        for name in ("masked_state_indices", "start_gate_masked_state_indices"):
+        for name in ("masked_state_indices", "start_gate_masked_state_indices", "brake_gate_masked_state_indices"):
             indices = getattr(self, name)
             if not indices:
                 continue

@@ -51,8 +51,8 @@ def encoder_config(config: KDPConfig) -> KDPConfig:
 
 
 def make_start_gate(config: KDPConfig, kind: str = "start") -> StartGate:
-    """The start gate (``kind="start"``) or the brake gate (``"brake"``: it reads every feature the
-    policy reads) of a driving-env policy config (its state and action layouts are the env's), whose
+    """The start gate (``kind="start"``) or the brake gate (``"brake"``), each blind to its own masked
+    state indices, of a driving-env policy config (its state and action layouts are the env's), whose
     features ``KDPConfig.validate_features`` has checked (the masked state indices among them)."""
     from kdp_lerobot import spec
 
@@ -62,12 +62,11 @@ def make_start_gate(config: KDPConfig, kind: str = "start") -> StartGate:
                          f"({spec.STATE_DIM} values); this policy's is {None if state is None else state.shape[0]}")
     keys = list(config.observation_features)
     state_offset = sum(config.observation_features[k].shape[0] for k in keys[:keys.index("observation.state")])
-    if kind == "brake":
-        return BrakeGate(config, config.observation_dim, config.action_feature.shape[0],
-                         spec.STATE_NAMES.index("speed"), spec.ACTION_NAMES.index("accel"))
-    masked = [state_offset + i for i in config.start_gate_masked_state_indices]
-    return StartGate(config, config.observation_dim, config.action_feature.shape[0], spec.STATE_NAMES.index("speed"),
-                     spec.ACTION_NAMES.index("accel"), masked)
+    brake = kind == "brake"
+    indices = config.brake_gate_masked_state_indices if brake else config.start_gate_masked_state_indices
+    return (BrakeGate if brake else StartGate)(config, config.observation_dim, config.action_feature.shape[0],
+                                               spec.STATE_NAMES.index("speed"), spec.ACTION_NAMES.index("accel"),
+                                               [state_offset + i for i in indices])
 
 
 class StartGate(nn.Module):

@@ -18,8 +18,8 @@ converted from the config at each decision. ``--policy-option key=value`` sets t
 ``--gate brake`` trains the brake gate instead (``brake_gate``): on the frames where the recorded
 ego moves (at 0.5 m/s or faster) and its label brakes hard (a2 <= -0.5) or not at all (a2 >= 0),
 ``brake_labels``, in equal shares; ``--policy-option`` then sets ``brake_gate_threshold``,
-``brake_gate_frames`` and ``brake_gate_brake``. A checkpoint with a start gate keeps it, so the two
-gates can be trained one after the other.
+``brake_gate_frames``, ``brake_gate_brake`` and ``brake_gate_masked_state_indices``. A checkpoint
+with a start gate keeps it, so the two gates can be trained one after the other.
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ from kdp_lerobot import spec
 #: The config fields of each gate that --policy-option may set.
 GATE_FIELDS = {"start": ("start_gate_threshold", "start_gate_frames", "start_gate_start", "start_gate_veto",
                          "start_gate_masked_state_indices"),
-               "brake": ("brake_gate_threshold", "brake_gate_frames", "brake_gate_brake")}
+               "brake": ("brake_gate_threshold", "brake_gate_frames", "brake_gate_brake",
+                         "brake_gate_masked_state_indices")}
 #: Per gate: its config switch, its module in KDPModel, and the names of its two labels (1, 0).
 GATES = {"start": ("start_gate", "gate", ("start", "hold")), "brake": ("brake_gate", "brake_gate", ("brake", "no_brake"))}
 
