@@ -24,7 +24,10 @@ mean p(start) and the share at or above the gate's threshold.
 With ``--dataset-root``: how often the dataset's labels brake hard (``a2`` below -0.5 and below
 -0.9), per scenario: the share of frames a policy sees such a label in, and how many of the hard
 brakes (``a2`` < -0.5) hold a standing ego (below ``--standing-speed`` m/s) rather than slow a
-moving one (the frames ``kdp-train --brake-min-speed`` leaves out or keeps).
+moving one (the frames ``kdp-train --brake-min-speed`` leaves out or keeps); the labels of a
+standing ego by value; and, after each band of the ego's last accelerator command, the share of
+the brake gate's labelled frames that brake hard (what a gate that reads the command history
+learns to expect after its own cap).
 
 With both: instead of a trace, can the policy tell a standing ego's labels apart? At up to
 ``--frames`` recorded frames of ``--scenario`` where the ego stands (below ``--standing-speed``)
@@ -227,6 +230,34 @@ def label_stats(root: str, frames: dict[str, np.ndarray], standing_speed: float 
             counts = [(x <= -1).sum(), ((x > -1) & (x <= -0.5)).sum(), ((x > -0.5) & (x <= 0)).sum(),
                       ((x > 0) & (x <= 0.2)).sum(), (x > 0.2).sum()]
             print(f"| {scenario} | {int(m.sum())} | " + " | ".join(str(int(c)) for c in counts) + " |")
+    print("\nthe brake gate's labels (a moving ego's hard brake a2 <= -0.5 or none a2 >= 0, "
+          "kdp-gate --gate brake) after the ego's last accelerator command\n")
+    print("| last command | labelled moving frames | share that brake hard |")
+    print("|---|---|---|")
+    for name, n, share in brakes_after_last_command(frames):
+        print(f"| {name} | {n} | {share:.3f} |")
+
+
+#: Bands of the ego's last executed accelerator command (``action_t-1.accel``), for the brake labels.
+LAST_COMMAND_BANDS = (("a2 <= -0.5", lambda a: a <= -0.5), ("-0.5 < a2 < 0", lambda a: (a > -0.5) & (a < 0)),
+                      ("a2 >= 0", lambda a: a >= 0))
+
+
+def brakes_after_last_command(frames: dict[str, np.ndarray]) -> list[tuple[str, int, float]]:
+    """Per band of the ego's last accelerator command: the moving frames with a brake label
+    (kdp-gate's, ``training.inmemory.brake_labels``: a hard brake or none) and the share of hard brakes."""
+    import torch
+
+    from kdp_lerobot.training.inmemory import brake_labels
+
+    label = brake_labels(torch.from_numpy(np.stack([np.zeros_like(frames["a2"]), frames["a2"]], 1)),
+                         torch.from_numpy(frames["state"])).numpy()
+    last = frames["state"][:, spec.STATE_NAMES.index("action_t-1.accel")]
+    rows = []
+    for name, band in LAST_COMMAND_BANDS:
+        m = (label >= 0) & band(last)
+        rows.append((name, int(m.sum()), float(label[m].mean()) if m.any() else float("nan")))
+    return rows
 
 
 def standing_test(args, frames: dict[str, np.ndarray]) -> None:

@@ -438,3 +438,18 @@ def test_go_wait_probe_brake_labels_and_executed_brakes(tmp_path, monkeypatch):
     line = mod.executed_brakes([str(tmp_path)], "Roundabout")
     assert line.startswith("the recorded driver executed a2 <= -0.5 in 2 of 4 moving Roundabout frames")
     assert "(1 frames) it executed a2 -0.60" in line and "below 0 in 100%" in line
+
+
+def test_braking_probe_hard_brakes_after_the_last_command(monkeypatch):
+    """scripts/braking_probe.py: the brake labels of moving frames, by the ego's last accelerator command."""
+    import numpy as np
+
+    from kdp_lerobot import spec
+
+    mod = _script_module("braking_probe")
+    state = np.zeros((6, spec.STATE_DIM), dtype=np.float32)
+    state[:, spec.STATE_NAMES.index("speed")] = np.array([5.0, 5.0, 5.0, 5.0, 5.0, 0.2]) / spec.MAX_SPEED
+    state[:, spec.STATE_NAMES.index("action_t-1.accel")] = [-0.8, -0.6, -0.2, 0.3, 0.5, -1.0]
+    a2 = np.array([-0.9, 0.1, -0.7, 0.2, -0.3, -1.0], dtype=np.float32)  # the mild brake and the standing ego: no label
+    rows = mod.brakes_after_last_command({"state": state, "a2": a2})
+    assert rows == [("a2 <= -0.5", 2, 0.5), ("-0.5 < a2 < 0", 1, 1.0), ("a2 >= 0", 1, 0.0)]
