@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from kdp_lerobot import spec
+from kdp_lerobot.training.inmemory import BRAKE_HARD, BRAKE_NONE
 
 
 def trace(args) -> None:
@@ -161,16 +162,24 @@ def nearby_cars(traffic, ego_pos, radius: float) -> str:
     return "; ".join(out) or "-"
 
 
-def read_frames(root: str, lidar: bool = False) -> dict[str, np.ndarray]:
-    """Every frame of a LeRobot v3.0 dataset: ``state``, ``a2`` (the accelerator label), ``episode``,
-    ``scenario`` (index into ``spec.SCENARIOS``), and with ``lidar`` also ``lidar``."""
-    import pyarrow.parquet as pq
-
+def parquet_files(root: str) -> list[str]:
+    """The data files of a LeRobot v3.0 dataset root."""
     files = sorted(glob.glob(str(Path(root) / "data" / "*" / "*.parquet")))
     if not files:
         raise SystemExit(f"braking_probe: no data/*/*.parquet under {root} (a LeRobot v3.0 dataset root?)")
+    return files
+
+
+def read_frames(root: str, lidar: bool = False, executed: bool = False) -> dict[str, np.ndarray]:
+    """Every frame of a LeRobot v3.0 dataset: ``state``, ``a2`` (the accelerator label), ``episode``,
+    ``scenario`` (index into ``spec.SCENARIOS``), with ``lidar`` also ``lidar``, and with
+    ``executed`` also ``executed_a2`` (the accelerator a DAgger recording's driver executed)."""
+    import pyarrow.parquet as pq
+
+    files = parquet_files(root)
     columns = ["action", "observation.state", "episode_index", "scenario_index"]
     columns += ["observation.environment_state"] if lidar else []
+    columns += ["executed_action"] if executed else []
     # one thread: pyarrow's reader threads can abort the interpreter at exit in a short script
     tables = [pq.read_table(f, columns=columns, use_threads=False) for f in files]
 
@@ -181,6 +190,8 @@ def read_frames(root: str, lidar: bool = False) -> dict[str, np.ndarray]:
               "episode": column("episode_index", np.int64), "scenario": column("scenario_index", np.int64).ravel()}
     if lidar:
         frames["lidar"] = column("observation.environment_state")
+    if executed:
+        frames["executed_a2"] = column("executed_action")[:, 1]
     return frames
 
 
@@ -238,20 +249,26 @@ def label_stats(root: str, frames: dict[str, np.ndarray], standing_speed: float 
         print(f"| {name} | {n} | {share:.3f} |")
 
 
+def brake_labels(a2: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """Per frame: 1 where a moving ego's label brakes hard, 0 where it does not brake, -1 otherwise
+    (kdp-gate's brake labels, ``training.inmemory.brake_labels``)."""
+    import torch
+
+    from kdp_lerobot.training.inmemory import brake_labels as labels
+
+    return labels(torch.from_numpy(np.stack([np.zeros_like(a2), a2], 1)), torch.from_numpy(state)).numpy()
+
+
 #: Bands of the ego's last executed accelerator command (``action_t-1.accel``), for the brake labels.
-LAST_COMMAND_BANDS = (("a2 <= -0.5", lambda a: a <= -0.5), ("-0.5 < a2 < 0", lambda a: (a > -0.5) & (a < 0)),
-                      ("a2 >= 0", lambda a: a >= 0))
+LAST_COMMAND_BANDS = (("a2 <= -0.5", lambda a: a <= BRAKE_HARD),
+                      ("-0.5 < a2 < 0", lambda a: (a > BRAKE_HARD) & (a < BRAKE_NONE)),
+                      ("a2 >= 0", lambda a: a >= BRAKE_NONE))
 
 
 def brakes_after_last_command(frames: dict[str, np.ndarray]) -> list[tuple[str, int, float]]:
     """Per band of the ego's last accelerator command: the moving frames with a brake label
     (kdp-gate's, ``training.inmemory.brake_labels``: a hard brake or none) and the share of hard brakes."""
-    import torch
-
-    from kdp_lerobot.training.inmemory import brake_labels
-
-    label = brake_labels(torch.from_numpy(np.stack([np.zeros_like(frames["a2"]), frames["a2"]], 1)),
-                         torch.from_numpy(frames["state"])).numpy()
+    label = brake_labels(frames["a2"], frames["state"])
     last = frames["state"][:, spec.STATE_NAMES.index("action_t-1.accel")]
     rows = []
     for name, band in LAST_COMMAND_BANDS:

@@ -44,22 +44,13 @@ import argparse
 
 import numpy as np
 
-from braking_probe import history_batch, previous_in_episode, read_frames, require_two_frame_history
+from braking_probe import (brake_labels, history_batch, parquet_files, previous_in_episode, read_frames,
+                           require_two_frame_history)
 
 from kdp_lerobot import spec
-from kdp_lerobot.training.inmemory import BRAKE_HARD, BRAKE_NONE
+from kdp_lerobot.training.inmemory import BRAKE_HARD, BRAKE_NONE, DECISION_STANDING_SPEED
 
 ONSET_ACCEL = 0.05  # the last executed accelerator at or below this: the ego was not yet starting
-
-
-def brake_labels(a2: np.ndarray, state: np.ndarray) -> np.ndarray:
-    """Per frame: 1 where a moving ego's label brakes hard, 0 where it does not brake, -1 otherwise
-    (kdp-gate's brake labels, ``training.inmemory.brake_labels``)."""
-    import torch
-
-    from kdp_lerobot.training.inmemory import brake_labels as labels
-
-    return labels(torch.from_numpy(np.stack([np.zeros_like(a2), a2], 1)), torch.from_numpy(state)).numpy()
 
 
 def standing_frames(frames: dict[str, np.ndarray], scenario: str, decision: str = "start") -> tuple[np.ndarray, np.ndarray]:
@@ -245,24 +236,13 @@ class PolicyView:
 def executed_brakes(roots: list[str], scenario: str) -> str | None:
     """What the driver of recorded DAgger episodes did where its labeler would brake a moving ego
     hard: a line from their ``executed_action`` column, or None if the datasets have none."""
-    import glob
-    from pathlib import Path
-
     import pyarrow.parquet as pq
 
-    files = [f for r in roots for f in sorted(glob.glob(str(Path(r) / "data" / "*" / "*.parquet")))]
-    if not files or any("executed_action" not in pq.read_schema(f).names for f in files):
+    if any("executed_action" not in pq.read_schema(f).names for r in roots for f in parquet_files(r)):
         return None
-    columns = ["observation.state", "action", "executed_action", "scenario_index"]
-    tables = [pq.read_table(f, columns=columns, use_threads=False) for f in files]
-
-    def column(name):
-        return np.concatenate([np.asarray(t.column(name).to_pylist(), dtype=np.float32) for t in tables])
-
-    state, a2, done = column("observation.state"), column("action")[:, 1], column("executed_action")[:, 1]
-    here = column("scenario_index").ravel() == spec.SCENARIOS.index(scenario)
-    from kdp_lerobot.training.inmemory import DECISION_STANDING_SPEED
-
+    parts = [read_frames(r, executed=True) for r in roots]
+    state, a2, done = (np.concatenate([f[k] for f in parts]) for k in ("state", "a2", "executed_a2"))
+    here = np.concatenate([f["scenario"] for f in parts]) == spec.SCENARIOS.index(scenario)
     moving = here & (spec.ego_speed(state) >= DECISION_STANDING_SPEED)
     hard = here & (brake_labels(a2, state) == 1)
     if not hard.any():

@@ -430,7 +430,7 @@ def test_go_wait_probe_brake_labels_and_executed_brakes(tmp_path, monkeypatch):
 
     (tmp_path / "data" / "chunk-000").mkdir(parents=True)
     table = {"observation.state": state.tolist(), "action": np.stack([np.zeros(5), a2], 1).tolist(),
-             "scenario_index": [[spec.SCENARIOS.index("Roundabout")]] * 5}
+             "episode_index": [0] * 5, "scenario_index": [[spec.SCENARIOS.index("Roundabout")]] * 5}
     pq.write_table(pa.table(table), tmp_path / "data" / "chunk-000" / "file-000.parquet")
     assert mod.executed_brakes([str(tmp_path)], "Roundabout") is None  # no executed_action column
     table["executed_action"] = [[0.0, x] for x in (-0.6, 0.1, 0.0, -1.0, -0.7)]
