@@ -72,6 +72,8 @@ def make_start_gate(config: KDPConfig, kind: str = "start") -> StartGate:
 class StartGate(nn.Module):
     """p(start) of a standing ego from its normalized observation history, and the gating rule."""
 
+    kind = "start"  # the config's ``<kind>_gate`` field, named by the never-trained refusal
+
     def __init__(self, config: KDPConfig, obs_dim: int, action_dim: int, speed_index: int, accel_index: int,
                  masked_obs_indices: list[int] | None = None):
         super().__init__()
@@ -113,6 +115,20 @@ class StartGate(nn.Module):
         """[B] whether the ego of each normalized ``observation.state`` row [B, state_dim] stands."""
         return state[:, self.speed_index] < self.standing_speed
 
+    def count(self, history: Callable[[], Tensor], where: Tensor, threshold: float,
+              run: Tensor | None) -> Tensor:
+        """Each env's new count of consecutive decisions, where ``where`` [B] holds, with the gate's
+        p >= ``threshold`` (0 elsewhere; ``run`` None: a new episode). ``history()`` is built only
+        where some env needs the gate. A gate that was never trained refuses."""
+        if not self.trained:
+            flag = " --gate brake" if self.kind == "brake" else ""
+            raise ValueError(f"this policy's {self.kind} gate was never trained ({self.kind}_gate=True without "
+                             f"kdp-gate): train it with `kdp-gate{flag} --policy ... --dataset-root ... --output-dir ...`")
+        with torch.inference_mode():
+            p = torch.sigmoid(self.logit(history())) if bool(where.any()) else torch.zeros(len(where))
+        run = torch.zeros(len(where), dtype=torch.long) if run is None else run
+        return torch.where(where & (p >= threshold), run + 1, torch.zeros_like(run))
+
     def apply(self, history: Callable[[], Tensor], state: Tensor, action: Tensor,
               run: Tensor | None) -> tuple[Tensor, Tensor]:
         """Gate the normalized actions [B, A] of one decision. ``history()``: the normalized
@@ -120,16 +136,9 @@ class StartGate(nn.Module):
         stands; ``state`` [B, state_dim]: the current normalized state. ``run`` [B]: each env's count
         of consecutive standing decisions with p(start) >= threshold so far (None: a new episode).
         Returns the executed actions and the new counts."""
-        if not self.trained:
-            raise ValueError("this policy's start gate was never trained (start_gate=True without kdp-gate): "
-                             "train it with `kdp-gate --policy ... --dataset-root ... --output-dir ...`")
         cfg = self.config
         standing = self.standing(state)
-        with torch.inference_mode():
-            p_start = torch.sigmoid(self.logit(history())) if bool(standing.any()) else torch.zeros(len(state))
-        go = standing & (p_start >= cfg.start_gate_threshold)
-        run = torch.zeros(len(state), dtype=torch.long) if run is None else run
-        run = torch.where(go, run + 1, torch.zeros_like(run))
+        run = self.count(history, standing, cfg.start_gate_threshold, run)
         action = action.clone()
         a = action[:, self.accel_index]
         hold = standing & (run < cfg.start_gate_frames)
@@ -146,20 +155,15 @@ class StartGate(nn.Module):
 class BrakeGate(StartGate):
     """p(hard brake) of a moving ego from its normalized observation history, and the braking rule."""
 
+    kind = "brake"
+
     def apply(self, history: Callable[[], Tensor], state: Tensor, action: Tensor,
               run: Tensor | None) -> tuple[Tensor, Tensor]:
         """As :meth:`StartGate.apply`, for a moving ego: ``run`` counts its consecutive decisions
         with p(brake) >= threshold; from ``brake_gate_frames`` on, the accelerator is at most
         ``brake_gate_brake``."""
-        if not self.trained:
-            raise ValueError("this policy's brake gate was never trained (brake_gate=True without kdp-gate): "
-                             "train it with `kdp-gate --gate brake --policy ... --dataset-root ... --output-dir ...`")
         cfg = self.config
-        moving = ~self.standing(state)
-        with torch.inference_mode():
-            p_brake = torch.sigmoid(self.logit(history())) if bool(moving.any()) else torch.zeros(len(state))
-        run = torch.zeros(len(state), dtype=torch.long) if run is None else run
-        run = torch.where(moving & (p_brake >= cfg.brake_gate_threshold), run + 1, torch.zeros_like(run))
+        run = self.count(history, ~self.standing(state), cfg.brake_gate_threshold, run)
         action = action.clone()
         a = action[:, self.accel_index]
         cap = self.normalized_accel(cfg.brake_gate_brake).to(a.dtype)
