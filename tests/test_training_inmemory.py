@@ -101,12 +101,17 @@ def test_activation_analysis_writes_plots_and_gif(tiny_run, tmp_path):
     finally:
         for env_id, (_, limit) in ENV_SPECS.items():
             gym.registry[env_id].max_episode_steps = limit
-    for name in ("temporal_activation.png", "scenario_activation.png", "rollout_inramp.gif", "activation.json"):
+    for name in ("temporal_activation.png", "scenario_activation.png", "scenario_activation_layers.png",
+                 "rollout_inramp.gif", "activation.json"):
         assert (out / name).stat().st_size > 0, name
     data = json.loads((out / "activation.json").read_text())
     mean = np.array(data["scenario_mean"]["InRamp"])
     assert mean.shape == (8,) and mean.sum() == pytest.approx(1.0, abs=1e-4)  # renormalized top-k weights
     assert len(data["temporal_first_episode"]["Intersection"]) <= 6
+    per_layer = data["specialization"]["per_layer"]
+    assert len(per_layer) == len(data["scenario_per_layer"]["InRamp"])  # one entry per MoE layer
+    assert all(0.0 <= layer["mi"] <= np.log(2) + 1e-9 for layer in per_layer)
+    assert set(data["specialization"]["pooled"]["most_specific"]) == {"InRamp", "Intersection"}
 
 
 def test_single_frame_observations_when_no_obs_deltas():

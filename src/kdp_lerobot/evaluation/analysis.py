@@ -10,8 +10,13 @@ For each scenario, runs ``--episodes`` episodes with the policy (one env, so the
   denoising steps (the paper's "activation probability");
 - ``scenario_activation.png``: experts x scenarios, the same weights averaged over all decisions
   of all episodes;
+- ``scenario_activation_layers.png``: the same, one panel per MoE layer. Expert e of one layer and
+  expert e of another are different weights with nothing in common but the index, so the pooled
+  figure mixes unrelated units wherever the layers' routers give the scenarios different experts;
+  the training loss's I(K, E) is per layer too (its mean over layers);
 - ``rollout_<scenario>.gif``: the first episode, rendered;
-- ``activation.json``: the numbers behind both plots.
+- ``activation.json``: the numbers behind the plots, and :func:`specialization` of the pooled and of
+  each layer's scenario means (``specialization``).
 
 ``--scenarios Route`` (alone or beside scenarios) drives ``--episodes`` continuous routes
 (``kdp_lerobot/Route-v0``, seeds ``--seed + i``, ``--batch-envs`` of them in lockstep with a
@@ -43,6 +48,28 @@ import numpy as np
 
 from kdp_lerobot import spec
 from kdp_lerobot.evaluation.metrics import EVAL_SEED_BASE
+
+
+def specialization(means: dict[str, list[float]]) -> dict:
+    """Scenario-level specialization of scenario -> mean expert weights, the scenarios equally likely:
+    ``mi`` I(K, E) and ``entropy`` H(E) in nats, with P(e | k) the scenario's normalized weights, and
+    per scenario its most specific expert (``expert``, 0-based; ``ratio`` of its weight there,
+    ``weight``, to its largest weight in any other scenario, ``elsewhere``; the ratio is capped at
+    999, an expert no other scenario uses; among ties the heavier one)."""
+    names = list(means)
+    p = np.stack([np.asarray(means[k], dtype=np.float64) for k in names])
+    p = p / p.sum(axis=1, keepdims=True)  # [K, E]
+    pe = p.mean(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mi = float(np.where(p > 0, p * np.log(p / pe), 0.0).sum() / len(names))
+    entropy = float(-(pe[pe > 0] * np.log(pe[pe > 0])).sum())
+    best = {}
+    for i, k in enumerate(names):
+        elsewhere = np.delete(p, i, axis=0).max(axis=0)
+        ratio = np.minimum(p[i] / np.maximum(elsewhere, 1e-9), 999.0)
+        e = max(range(len(ratio)), key=lambda j: (ratio[j], p[i, j]))  # ties (unused elsewhere): the heavier
+        best[k] = {"expert": e, "ratio": float(ratio[e]), "weight": float(p[i, e]), "elsewhere": float(elsewhere[e])}
+    return {"mi": mi, "entropy": entropy, "most_specific": best}
 
 
 def rollout_routing(actor, env, seed: int, render: bool = False):
@@ -117,6 +144,33 @@ def plot_scenario(scenario_mean: dict[str, np.ndarray], path: Path,
     plt.close(fig)
 
 
+def plot_scenario_layers(per_layer: dict[str, np.ndarray], path: Path) -> None:
+    """One experts x scenarios panel per MoE layer, each titled with that layer's I(K, E)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(per_layer)
+    n_layer = len(per_layer[names[0]])
+    fig, axes = plt.subplots(n_layer, 1, figsize=(8, (0.6 * len(names) + 1.0) * n_layer), squeeze=False)
+    for layer, ax in enumerate(axes[:, 0]):
+        m = np.stack([np.asarray(per_layer[n][layer]) for n in names])  # [S, E]
+        ax.imshow(m, aspect="auto", cmap="viridis", vmin=0.0, vmax=1.0)
+        for i in range(m.shape[0]):
+            for j in range(m.shape[1]):
+                ax.text(j, i, f"{m[i, j]:.2f}", ha="center", va="center", color="w" if m[i, j] < 0.6 else "k",
+                        fontsize=8)
+        ax.set_xticks(range(m.shape[1]), [str(j + 1) for j in range(m.shape[1])])
+        ax.set_yticks(range(len(names)), names)
+        mi = specialization({n: m[i] for i, n in enumerate(names)})["mi"]
+        ax.set_title(f"MoE layer {layer + 1}: I(K, E) = {mi:.3f} nats", fontsize=10)
+    axes[-1, 0].set_xlabel("expert")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def analyze(actor, scenarios: list[str], episodes: int, out: Path, seed: int = EVAL_SEED_BASE,
             gif: bool = True, progress: bool = True) -> dict:
     from tqdm import tqdm
@@ -146,12 +200,19 @@ def analyze(actor, scenarios: list[str], episodes: int, out: Path, seed: int = E
             env.close()
     plot_temporal(temporal, out / "temporal_activation.png")
     plot_scenario(scenario_mean, out / "scenario_activation.png")
+    plot_scenario_layers(per_layer, out / "scenario_activation_layers.png")
+    n_layer = next(iter(per_layer.values())).shape[0]
     result = {
         "seeds": f"{seed}..{seed + episodes - 1} per scenario",
         "outcomes": outcomes,
         "scenario_mean": {k: v.tolist() for k, v in scenario_mean.items()},
         "scenario_per_layer": {k: v.tolist() for k, v in per_layer.items()},
         "temporal_first_episode": {k: v.tolist() for k, v in temporal.items()},
+        "specialization": {
+            "pooled": specialization(scenario_mean) if len(scenarios) > 1 else None,
+            "per_layer": [specialization({k: v[layer] for k, v in per_layer.items()})
+                          for layer in range(n_layer)] if len(scenarios) > 1 else None,
+        },
     }
     (out / "activation.json").write_text(json.dumps(result, indent=1))
     return result
@@ -403,6 +464,10 @@ def main(argv: list[str] | None = None) -> int:
     for sc, m in (result["scenario_mean"] if result else {}).items():
         top = np.argsort(m)[::-1][:2] + 1
         print(f"{sc}: most active experts {top.tolist()}, outcomes {result['outcomes'][sc]}")
+    if result and result["specialization"]["pooled"]:
+        spec_ = result["specialization"]
+        print(f"I(K, E): {spec_['pooled']['mi']:.3f} nats over the layers' mean weights; per MoE layer "
+              + ", ".join(f"{layer['mi']:.3f}" for layer in spec_["per_layer"]))
     if routes:
         for kind, m in routes["block_type_mean"].items():
             top = np.argsort(m)[::-1][:2] + 1
