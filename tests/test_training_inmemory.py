@@ -96,8 +96,9 @@ def test_activation_analysis_writes_plots_and_gif(tiny_run, tmp_path):
     for env_id in ENV_SPECS:
         gym.registry[env_id].max_episode_steps = 6
     try:
+        # as kdp-benchmark's: the seed checkpoints store no ensembling and are benchmarked with it
         assert analyze_main(["--policy", str(ckpt), "--episodes", "2", "--scenarios", "InRamp,Intersection",
-                             "--out", str(out), "--no-progress"]) == 0
+                             "--temporal-ensemble-coeff", "0.01", "--out", str(out), "--no-progress"]) == 0
     finally:
         for env_id, (_, limit) in ENV_SPECS.items():
             gym.registry[env_id].max_episode_steps = limit

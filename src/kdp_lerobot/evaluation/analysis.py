@@ -413,7 +413,7 @@ def analyze_routes(actor, episodes: int, out: Path, seed: int = EVAL_SEED_BASE, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    from kdp_lerobot.evaluation.benchmark import ROUTE, load_policy_actor, scenarios_arg
+    from kdp_lerobot.evaluation.benchmark import ROUTE, ensemble_coeff_arg, load_policy_actor, scenarios_arg
 
     p = argparse.ArgumentParser(prog="kdp-analyze", description=__doc__.splitlines()[0],
                                 formatter_class=spec.HelpFormatter)
@@ -424,6 +424,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=EVAL_SEED_BASE)
     p.add_argument("--noise-scheduler", choices=["DDPM", "DDIM"], default=None)
     p.add_argument("--num-inference-steps", type=int, default=None)
+    p.add_argument("--temporal-ensemble-coeff", type=ensemble_coeff_arg, default=None, metavar="COEFF|off",
+                   help="as kdp-benchmark's: drive with temporal ensembling at this weight, or 'off' "
+                        "(default: the checkpoint's)")
     p.add_argument("--no-gif", action="store_true")
     p.add_argument("--threads", type=spec.threads_arg, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--out", default="outputs/analysis")
@@ -450,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {args.episodes}")
         actor = load_policy_actor(args.policy, "cpu", args.noise_scheduler, args.num_inference_steps,
-                                  require_type="kdp")
+                                  require_type="kdp", temporal_ensemble_coeff=args.temporal_ensemble_coeff)
         result = analyze(actor, scenarios, args.episodes, Path(args.out), args.seed, gif=not args.no_gif,
                          progress=not args.no_progress) if scenarios else None
         routes = None
