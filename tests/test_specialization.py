@@ -25,3 +25,13 @@ def test_most_specific_expert_is_the_largest_ratio_to_any_other_scenario():
     assert out["most_specific"]["a"]["ratio"] == pytest.approx(1.2)
     assert out["most_specific"]["b"] == {"expert": 1, "ratio": pytest.approx(1.4), "weight": pytest.approx(0.7),
                                          "elsewhere": pytest.approx(0.5)}
+
+
+def test_one_scenario_has_no_specialization_but_still_gets_its_layer_figure(tmp_path):
+    from kdp_lerobot.evaluation.analysis import plot_scenario_layers
+
+    with pytest.raises(ValueError, match="at least two"):
+        specialization({"Roundabout": [0.5, 0.5]})
+    per_layer = {"Roundabout": [[0.5, 0.5, 0.0], [0.0, 1.0, 0.0]]}  # kdp-analyze --scenarios Roundabout
+    plot_scenario_layers(per_layer, tmp_path / "layers.png")
+    assert (tmp_path / "layers.png").stat().st_size > 0

@@ -57,6 +57,8 @@ def specialization(means: dict[str, list[float]]) -> dict:
     ``weight``, to its largest weight in any other scenario, ``elsewhere``; the ratio is capped at
     999, an expert no other scenario uses; among ties the heavier one)."""
     names = list(means)
+    if len(names) < 2:
+        raise ValueError(f"specialization compares scenarios: needs at least two, got {names}")
     p = np.stack([np.asarray(means[k], dtype=np.float64) for k in names])
     p = p / p.sum(axis=1, keepdims=True)  # [K, E]
     pe = p.mean(axis=0)
@@ -145,7 +147,8 @@ def plot_scenario(scenario_mean: dict[str, np.ndarray], path: Path,
 
 
 def plot_scenario_layers(per_layer: dict[str, np.ndarray], path: Path) -> None:
-    """One experts x scenarios panel per MoE layer, each titled with that layer's I(K, E)."""
+    """One experts x scenarios panel per MoE layer, each titled with that layer's I(K, E) (with two
+    scenarios or more)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -163,8 +166,10 @@ def plot_scenario_layers(per_layer: dict[str, np.ndarray], path: Path) -> None:
                         fontsize=8)
         ax.set_xticks(range(m.shape[1]), [str(j + 1) for j in range(m.shape[1])])
         ax.set_yticks(range(len(names)), names)
-        mi = specialization({n: m[i] for i, n in enumerate(names)})["mi"]
-        ax.set_title(f"MoE layer {layer + 1}: I(K, E) = {mi:.3f} nats", fontsize=10)
+        title = f"MoE layer {layer + 1}"
+        if len(names) > 1:  # one scenario has no I(K, E)
+            title += f": I(K, E) = {specialization({n: m[i] for i, n in enumerate(names)})['mi']:.3f} nats"
+        ax.set_title(title, fontsize=10)
     axes[-1, 0].set_xlabel("expert")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
