@@ -146,9 +146,9 @@ def plot_scenario(scenario_mean: dict[str, np.ndarray], path: Path,
     plt.close(fig)
 
 
-def plot_scenario_layers(per_layer: dict[str, np.ndarray], path: Path) -> None:
-    """One experts x scenarios panel per MoE layer, each titled with that layer's I(K, E) (with two
-    scenarios or more)."""
+def plot_scenario_layers(per_layer: dict[str, np.ndarray], path: Path, mi: list[float] | None = None) -> None:
+    """One experts x scenarios panel per MoE layer, each titled with that layer's I(K, E) ``mi[layer]``
+    where given (None: one scenario, which has none)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -166,10 +166,7 @@ def plot_scenario_layers(per_layer: dict[str, np.ndarray], path: Path) -> None:
                         fontsize=8)
         ax.set_xticks(range(m.shape[1]), [str(j + 1) for j in range(m.shape[1])])
         ax.set_yticks(range(len(names)), names)
-        title = f"MoE layer {layer + 1}"
-        if len(names) > 1:  # one scenario has no I(K, E)
-            title += f": I(K, E) = {specialization({n: m[i] for i, n in enumerate(names)})['mi']:.3f} nats"
-        ax.set_title(title, fontsize=10)
+        ax.set_title(f"MoE layer {layer + 1}" + (f": I(K, E) = {mi[layer]:.3f} nats" if mi else ""), fontsize=10)
     axes[-1, 0].set_xlabel("expert")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -205,19 +202,19 @@ def analyze(actor, scenarios: list[str], episodes: int, out: Path, seed: int = E
             env.close()
     plot_temporal(temporal, out / "temporal_activation.png")
     plot_scenario(scenario_mean, out / "scenario_activation.png")
-    plot_scenario_layers(per_layer, out / "scenario_activation_layers.png")
     n_layer = next(iter(per_layer.values())).shape[0]
+    several = len(scenarios) > 1  # specialization compares scenarios
+    layers = ([specialization({k: v[layer] for k, v in per_layer.items()}) for layer in range(n_layer)]
+              if several else None)
+    plot_scenario_layers(per_layer, out / "scenario_activation_layers.png",
+                         [x["mi"] for x in layers] if several else None)
     result = {
         "seeds": f"{seed}..{seed + episodes - 1} per scenario",
         "outcomes": outcomes,
         "scenario_mean": {k: v.tolist() for k, v in scenario_mean.items()},
         "scenario_per_layer": {k: v.tolist() for k, v in per_layer.items()},
         "temporal_first_episode": {k: v.tolist() for k, v in temporal.items()},
-        "specialization": {
-            "pooled": specialization(scenario_mean) if len(scenarios) > 1 else None,
-            "per_layer": [specialization({k: v[layer] for k, v in per_layer.items()})
-                          for layer in range(n_layer)] if len(scenarios) > 1 else None,
-        },
+        "specialization": {"pooled": specialization(scenario_mean) if several else None, "per_layer": layers},
     }
     (out / "activation.json").write_text(json.dumps(result, indent=1))
     return result
