@@ -23,8 +23,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: The Markdown files whose commands are run (globs relative to the repository root).
-DOC_GLOBS = ("README.md", "recipes/*.md", "datasets/README.md", "datasets/*/README.md", "docs/*.md")
+#: The Markdown files whose commands are run (globs relative to the repository root), in this
+#: order: the results journal before the report, whose commands read what the journal's runs wrote.
+DOC_GLOBS = ("README.md", "recipes/*.md", "datasets/README.md", "datasets/*/README.md", "docs/[!r]*.md",
+             "docs/results_journal.md", "docs/*.md")
 
 #: What starts a command inside an inline code span (a span with a program but no arguments is a
 #: mention, not a command).

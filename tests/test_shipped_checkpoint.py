@@ -51,7 +51,7 @@ def test_shipped_checkpoint_samples_as_measured(shipped_checkpoint):
     """``lerobot-eval --policy.path`` takes the sampler from config.json: the shipped checkpoint
     keeps the one every number in docs/results.md was measured with (DDIM-10, ensembling 0.01),
     not the training default DDPM-100, with which it crashes in 0.18 of the Roundabout episodes
-    (docs/results.md, "The shipped checkpoint with the paper's sampler")."""
+    (docs/results_journal.md, "The shipped checkpoint with the paper's sampler")."""
     from kdp_lerobot.policy.configuration_kdp import KDPConfig
     from kdp_lerobot.policy.modeling_kdp import KDPPolicy
 

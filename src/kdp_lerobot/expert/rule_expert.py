@@ -41,10 +41,10 @@ class ExpertConfig:
 #: plans its braking at 1.5 m/s^2 (IDM's a and b), which lowers the acceleration variance the
 #: paper reports as comfort; docs/expert.md has its closed-loop results. ``sighted`` is ``smooth``
 #: giving way only to cars within the LiDAR's range of the ego, so that its yielding depends on
-#: nothing the policy's observation cannot show from afar (docs/results.md, "Can the policy see
-#: what its teacher yields to?"). ``planless`` is ``sighted`` that also gives way to every car that
-#: could, where it is now, be on a conflicting route (a ring car that may take the next exit or pass
-#: the ego's entry), since no observation shows which exit a car will take.
+#: nothing the policy's observation cannot show from afar (docs/results_journal.md, "Can the
+#: policy see what its teacher yields to?"). ``planless`` is ``sighted`` that also gives way to
+#: every car that could, where it is now, be on a conflicting route (a ring car that may take the
+#: next exit or pass the ego's entry), since no observation shows which exit a car will take.
 _SMOOTH = {"max_acc": 1.0, "comfort_dec": 1.5}
 _SIGHTED = {**_SMOOTH, "sight_range": spec.LIDAR_RANGE}
 EXPERT_STYLES: dict[str, dict[str, float | bool]] = {

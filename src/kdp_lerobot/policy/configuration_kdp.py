@@ -302,7 +302,7 @@ class KDPConfig(PreTrainedConfig):
     #: by ``kdp-gate`` on standing frames after the policy, which caps the accelerator of a standing
     #: ego at "no throttle" until the classifier has said "start" for ``start_gate_frames`` decisions
     #: in a row. The policy's samples barely tell a start from a hold at a yield line; a dedicated
-    #: classifier on the same observation does (docs/results.md, "A start gate"). Default off: no
+    #: classifier on the same observation does (docs/results_journal.md, "A start gate"). Default off: no
     #: gate, and checkpoints without one load unchanged.
     start_gate: bool = False
     #: The gate's p(start) at or above which a decision counts as "start".

@@ -1,7 +1,7 @@
 """The start gate: may a standing ego start? A go-or-wait classifier beside the diffusion policy.
 
 At a yield line the policy must choose between holding and starting; its samples barely tell the
-two apart (docs/results.md, "Go or wait: what the observation holds": AUC 0.63 on unseen
+two apart (docs/results_journal.md, "Go or wait: what the observation holds": AUC 0.63 on unseen
 Roundabout frames), while the same observation encoder trained for that decision alone separates
 them at about 0.86. The gate is that classifier, kept inside the policy:
 

@@ -38,11 +38,12 @@ Options beyond ``lerobot-train``'s data path:
 - ``--brake-weight W`` (1 = off, the default): frames whose recorded action brakes harder than
   ``--brake-threshold`` (a2 < -0.5 by default) are drawn W times as often as the others, within
   each task under ``--stratify``. The rare hard brakes at yield points are what the policies miss
-  (docs/results.md, "The failures that repeat"); this gives them more of the gradient.
+  (docs/results_journal.md, "A DAgger round driven by the shipped checkpoint", the failures that
+  repeat); this gives them more of the gradient.
   ``--brake-min-speed V`` (m/s, 0 = every hard brake, the default) weights only the hard brakes
   recorded while the ego moves at V or faster, leaving out the labels that hold a car already
   standing at a yield line (two thirds of them in the shipped data). It did not stop the waiting
-  the weight brings (docs/results.md, "Hard brakes of a moving ego").
+  the weight brings (docs/results_journal.md, "Hard brakes of a moving ego").
 - ``--keyframe-weight W`` (1 = off, the default): frames whose recorded accelerator label ``a2``
   differs from the accelerator applied one decision before (``action_t-1.accel`` in
   ``observation.state``) by more than ``--keyframe-threshold`` (0.3 by default, above the 0.1 action
